@@ -1,0 +1,1 @@
+"""tmscal.control."""

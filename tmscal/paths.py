@@ -1,0 +1,36 @@
+"""Where things live: the repo root (shipped recipes and datasets) and the dataset store."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+STORE_ENV = "TMSCAL_STORE"
+
+
+def repo_root() -> Path:
+    """The directory holding the shipped ``recipes/`` and ``datasets/``.
+
+    For a source checkout or an editable install that is the package's parent directory.
+    """
+    return Path(__file__).resolve().parent.parent
+
+
+def shipped_datasets() -> Path:
+    """The store of the datasets shipped with tmscal."""
+    return repo_root() / "datasets"
+
+
+def shipped_recipes() -> Path:
+    """The directory of the shipped recipes."""
+    return repo_root() / "recipes"
+
+
+def store_root(store: str | os.PathLike | None = None) -> Path:
+    """The dataset store: ``store`` if given, else ``$TMSCAL_STORE``, else ``./datasets``."""
+    if store is not None:
+        return Path(store)
+    env = os.environ.get(STORE_ENV)
+    if env:
+        return Path(env)
+    return Path.cwd() / "datasets"
