@@ -8,6 +8,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from tmscal.errors import TmscalError
 from tmscal.progress import Progress
 from tmscal.report import render_run
 from tmscal.runs import Run
@@ -43,3 +44,36 @@ def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Pat
     if not quiet:
         console.print(f"report: {final / 'index.html'}")
     return final
+
+
+def run_recipe(command: str, recipe_path, job, *, dataset=None, overrides=(), out="reports", quiet=False) -> int:
+    """Load a recipe for ``command``, run ``job(recipe, progress)`` in a run directory, check acceptance.
+
+    ``job`` returns ``(metrics, document, dataset_info)`` where ``dataset_info`` is
+    ``{name, sha256}`` or None. Returns the exit code: 0 ok, 1 acceptance failed.
+    A :class:`~tmscal.errors.TmscalError` raised by the job still writes the run (status
+    ``error``) before it propagates to the CLI's error mapping.
+    """
+    from tmscal.recipes import check_acceptance, load_recipe
+    from tmscal.runs import recipe_info, start_run
+
+    recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
+    run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
+    run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
+    try:
+        metrics, document, dataset_info = job(recipe, progress(quiet))
+        run.metrics, run.document, run.dataset = metrics, document, dataset_info
+        verdicts = check_acceptance(recipe, metrics)
+    except TmscalError as exc:
+        finish(run, "error", str(exc), quiet)
+        raise
+    except BaseException:
+        run.abandon()
+        raise
+    run.extra["acceptance"] = verdicts
+    failed = [v for v in verdicts if not v["passed"]]
+    status = "acceptance_failed" if failed else "ok"
+    finish(run, status, "; ".join(f"{v['metric']} = {v['value']} fails {v['rule']}" for v in failed), quiet)
+    for v in failed:
+        console.print(f"[red]acceptance failed[/red]: {v['metric']} = {v['value']} (needs {v['rule']})")
+    return 1 if failed else 0

@@ -1,0 +1,213 @@
+"""Recipes: TOML files that name a job's method, data, seed, settings and acceptance thresholds.
+
+A recipe has ``kind`` (the method; each kind belongs to exactly one command), ``dataset``,
+``seed``, the job's own sections, and an optional ``[acceptance]`` table of thresholds on the
+run's metrics::
+
+    [acceptance]
+    "states.T_1.test_sim_rmse" = "<= 0.5"
+
+Unknown keys are errors naming the key and the file. ``--set key.path=value`` overrides any
+field (the value parses as a TOML literal, so lists work; anything else is taken as a string).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import operator
+import re
+import tomllib
+from pathlib import Path
+from typing import Any, Callable
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from tmscal.errors import ConfigError, NotFoundError
+
+_KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
+# Modules whose import registers their recipe kinds (so a kind of another command is recognised).
+KIND_MODULES = ("tmscal.validation",)
+
+
+class Section(BaseModel):
+    """Base of every recipe section: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class ChannelRoles(Section):
+    """Channel roles; each list left out defaults to the dataset's channels of that role."""
+
+    states: list[str] | None = None
+    inputs: list[str] | None = None
+    disturbances: list[str] | None = None
+    outputs: list[str] | None = None
+
+
+class Recipe(Section):
+    """Fields every recipe has; a kind adds its own sections."""
+
+    kind: str
+    dataset: str | None = None
+    seed: int = 0
+    description: str = ""
+    channels: ChannelRoles = Field(default_factory=ChannelRoles)
+    acceptance: dict[str, str] = Field(default_factory=dict)
+
+    # set by load_recipe, not by the file
+    name: str = Field(default="", exclude=True)
+    path: str = Field(default="", exclude=True)
+
+
+def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
+    """Class decorator: recipes of ``kind`` belong to ``command`` and validate as this class."""
+
+    def deco(cls):
+        _KINDS[kind] = (command, cls)
+        return cls
+
+    return deco
+
+
+def kinds_of(command: str) -> list[str]:
+    return sorted(k for k, (c, _) in _KINDS.items() if c == command)
+
+
+# -- --set overrides ------------------------------------------------------------
+def parse_value(text: str) -> Any:
+    """A ``--set`` value as a TOML literal (``0.5``, ``[1, 2]``, ``"a"``, ``true``), else the string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Apply ``key.path=value`` overrides to a recipe's parsed TOML, in order."""
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected key.path=value")
+        parts = key.strip().split(".")
+        node = data
+        for part in parts[:-1]:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {item!r}: {part!r} is a value, not a table")
+            node = nxt
+        node[parts[-1]] = parse_value(value.strip())
+    return data
+
+
+# -- loading ----------------------------------------------------------------------
+def _pretty(err: dict) -> str:
+    loc = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "extra_forbidden":
+        return f"unknown key {loc!r}"
+    if err["type"] == "missing":
+        return f"missing key {loc!r}"
+    return f"{loc}: {err['msg']}"
+
+
+def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, overrides: list[str] = ()) -> Recipe:
+    """Read, override and validate a recipe for ``command``.
+
+    Raises
+    ------
+    NotFoundError
+        No such file.
+    ConfigError
+        Bad TOML, an unknown kind, a kind of another command, unknown or invalid keys.
+    """
+    for module in KIND_MODULES:
+        importlib.import_module(module)
+    path = Path(path)
+    if not path.is_file():
+        raise NotFoundError(f"recipe {path} does not exist")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = apply_overrides(data, list(overrides))
+    if dataset is not None:
+        data["dataset"] = dataset
+    kind = data.get("kind")
+    if kind is None:
+        raise ConfigError(f"{path}: missing key 'kind' (one of {', '.join(kinds_of(command)) or 'none yet'})")
+    if kind not in _KINDS:
+        raise ConfigError(f"{path}: unknown kind {kind!r}; known kinds: {', '.join(sorted(_KINDS))}")
+    owner, cls = _KINDS[kind]
+    if owner != command:
+        raise ConfigError(f"{path}: kind {kind!r} is a recipe for `tmscal {owner}`, not `tmscal {command}`")
+    try:
+        recipe = cls.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: " + "; ".join(_pretty(e) for e in exc.errors())) from None
+    recipe.name, recipe.path = path.stem, str(path)
+    for key, rule in recipe.acceptance.items():
+        parse_threshold(rule, key, path)
+    return recipe
+
+
+# -- acceptance ---------------------------------------------------------------------
+_OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt, "==": operator.eq, "!=": operator.ne}
+_RULE = re.compile(r"^\s*(<=|>=|==|!=|<|>)\s*([-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?)\s*$")
+
+
+def parse_threshold(rule: str, key: str = "", path: str | Path = "") -> tuple[str, float]:
+    m = _RULE.match(str(rule))
+    if not m:
+        raise ConfigError(f"{path}: acceptance {key!r} = {rule!r}: expected an operator (<= < >= > == !=) and a number, e.g. \"<= 0.5\"")
+    return m.group(1), float(m.group(2))
+
+
+def lookup_metric(metrics: dict, dotted: str):
+    """The value at a dotted path of nested ``metrics``, or KeyError."""
+    node: Any = metrics
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise KeyError(dotted)
+        node = node[part]
+    return node
+
+
+def check_acceptance(recipe: Recipe, metrics: dict) -> list[dict]:
+    """Evaluate every acceptance rule on ``metrics``.
+
+    Returns
+    -------
+    list of dict
+        ``{metric, rule, value, passed}`` per rule.
+
+    Raises
+    ------
+    ConfigError
+        A rule names a metric the run does not produce.
+    """
+    out = []
+    for key, rule in recipe.acceptance.items():
+        op, threshold = parse_threshold(rule, key, recipe.path)
+        try:
+            value = lookup_metric(metrics, key)
+        except KeyError:
+            raise ConfigError(f"{recipe.path}: acceptance names metric {key!r}, which this run does not produce") from None
+        if value is not None and (not isinstance(value, (int, float)) or isinstance(value, bool)):
+            raise ConfigError(f"{recipe.path}: acceptance metric {key!r} is {value!r}, not a number")
+        passed = value is not None and math.isfinite(value) and bool(_OPS[op](value, threshold))
+        out.append({"metric": key, "rule": rule, "value": value, "passed": passed})
+    return out
+
+
+def command_of(path: str | Path) -> str:
+    """The command a recipe file's ``kind`` belongs to (for quickstart)."""
+    for module in KIND_MODULES:
+        importlib.import_module(module)
+    path = Path(path)
+    try:
+        kind = tomllib.loads(path.read_text(encoding="utf-8")).get("kind")
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    if kind not in _KINDS:
+        raise ConfigError(f"{path}: unknown kind {kind!r}; known kinds: {', '.join(sorted(_KINDS))}")
+    return _KINDS[kind][0]
