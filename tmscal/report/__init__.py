@@ -3,6 +3,6 @@
 ``report/`` renders result objects; it never recomputes. The library never imports it.
 """
 
-from tmscal.report.html import render_run
+from tmscal.report.html import render_index, render_run
 
-__all__ = ["render_run"]
+__all__ = ["render_index", "render_run"]
