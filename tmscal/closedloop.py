@@ -18,7 +18,7 @@ import numpy as np
 from tmscal.control.base import Controller
 from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model
-from tmscal.models.simulate import step_function, choose_substeps
+from tmscal.models.simulate import choose_substeps, eigenvalues, step_function
 from tmscal.progress import Progress, of
 from tmscal.results import SolveResult, SolverTally
 
@@ -133,7 +133,7 @@ def run_closed_loop(
     x_lo, x_hi = plant.bounds("states")
     rng = np.random.default_rng(seed)
     noise = np.zeros(plant.ny) if noise_std is None else np.asarray(noise_std, dtype=float).reshape(plant.ny)
-    substeps = choose_substeps(plant, dt, x, u_prev, cycle.d[0]).substeps
+    substeps = choose_substeps(eigenvalues(plant, x, u_prev, cycle.d[0]), dt)
     advance = step_function(plant, dt, substeps)
     controller.reset(model if model is not None else plant, dt, u_prev)
 

@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from tmscal.errors import ConfigError, NotFoundError
 
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
+_RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
 KIND_MODULES = ("tmscal.validation",)
 
@@ -68,6 +69,20 @@ def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
         return cls
 
     return deco
+
+
+def runner(kind: str):
+    """Function decorator: ``fn(recipe, progress) -> (metrics, document, dataset_info)`` runs ``kind``."""
+
+    def deco(fn):
+        _RUNNERS[kind] = fn
+        return fn
+
+    return deco
+
+
+def runner_of(kind: str):
+    return _RUNNERS[kind]
 
 
 def kinds_of(command: str) -> list[str]:

@@ -17,7 +17,7 @@ from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model
 from tmscal.plants.registry import plant_model
 from tmscal.progress import Progress
-from tmscal.recipes import Recipe, Section, register
+from tmscal.recipes import Recipe, Section, register, runner
 
 
 class PlantSpec(Section):
@@ -166,3 +166,9 @@ def validate_pi(recipe: PIRecipe, progress: Progress | None = None) -> tuple[dic
     s.tables.append(Table("Controller steps", ["status", "count"], [[k, v] for k, v in sorted(res.tally.counts.items())],
                           note=f"{res.tally.n_failed} failed steps, fallback acted {int(res.fallback.sum())} times"))
     return metrics, doc, res
+
+
+@runner("pi")
+def run_pi(recipe: PIRecipe, progress: Progress | None = None):
+    metrics, doc, _ = validate_pi(recipe, progress)
+    return metrics, doc, None

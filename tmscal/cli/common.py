@@ -46,22 +46,23 @@ def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Pat
     return final
 
 
-def run_recipe(command: str, recipe_path, job, *, dataset=None, overrides=(), out="reports", quiet=False) -> int:
-    """Load a recipe for ``command``, run ``job(recipe, progress)`` in a run directory, check acceptance.
+def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="reports", quiet=False) -> int:
+    """Load a recipe for ``command``, run its kind's runner in a run directory, check acceptance.
 
-    ``job`` returns ``(metrics, document, dataset_info)`` where ``dataset_info`` is
-    ``{name, sha256}`` or None. Returns the exit code: 0 ok, 1 acceptance failed.
+    The runner (:func:`tmscal.recipes.runner`) returns ``(metrics, document, dataset_info)``
+    where ``dataset_info`` is ``{name, sha256}`` or None. Returns the exit code: 0 ok,
+    1 acceptance failed.
     A :class:`~tmscal.errors.TmscalError` raised by the job still writes the run (status
     ``error``) before it propagates to the CLI's error mapping.
     """
-    from tmscal.recipes import check_acceptance, load_recipe
+    from tmscal.recipes import check_acceptance, load_recipe, runner_of
     from tmscal.runs import recipe_info, start_run
 
     recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
     try:
-        metrics, document, dataset_info = job(recipe, progress(quiet))
+        metrics, document, dataset_info = runner_of(recipe.kind)(recipe, progress(quiet))
         run.metrics, run.document, run.dataset = metrics, document, dataset_info
         verdicts = check_acceptance(recipe, metrics)
     except TmscalError as exc:

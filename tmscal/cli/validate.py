@@ -12,11 +12,5 @@ from tmscal.cli.main import app
 @app.command()
 def validate(recipe: Path = O.Recipe, dataset: str = O.Dataset, set_: list[str] = O.Set, out: Path = O.Out,
              quiet: bool = O.Quiet) -> int:
-    """Validate a controller closed-loop (recipe kinds: pi)."""
-    from tmscal.validation import validate_pi
-
-    def job(r, progress):
-        metrics, doc, _ = validate_pi(r, progress)
-        return metrics, doc, None
-
-    return run_recipe("validate", recipe, job, dataset=dataset, overrides=set_, out=out, quiet=quiet)
+    """Validate a controller closed-loop on a plant over a cycle (recipe kinds: pi)."""
+    return run_recipe("validate", recipe, dataset=dataset, overrides=set_, out=out, quiet=quiet)
