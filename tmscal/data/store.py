@@ -66,12 +66,17 @@ def metadata(ds: Dataset) -> dict:
     }
 
 
+def check_free(name: str, store=None, *, force: bool = False) -> Path:
+    """The directory dataset ``name`` would be saved to; :class:`ExistsError` if taken and not ``force``."""
+    target = store_root(store) / check_name(name)
+    if target.exists() and not force:
+        raise ExistsError(f"dataset {name!r} exists at {target}; pass --force to replace it")
+    return target
+
+
 def save(ds: Dataset, store=None, *, force: bool = False) -> Path:
     """Write ``ds`` to the working store; return its directory."""
-    check_name(ds.name)
-    target = store_root(store) / ds.name
-    if target.exists() and not force:
-        raise ExistsError(f"dataset {ds.name!r} exists at {target}; pass --force to replace it")
+    target = check_free(ds.name, store, force=force)
     ds.provenance.setdefault("tmscal_version", __version__)
     meta = metadata(ds)
     try:
