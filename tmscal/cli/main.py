@@ -47,7 +47,7 @@ def _root(
 
 def _register() -> None:
     # Each command module adds itself to `app` / `datasets_app` on import.
-    from tmscal.cli import datasets, identify, ingest, quickstart, report, validate  # noqa: F401
+    from tmscal.cli import datasets, datasets_make, identify, ingest, quickstart, report, validate  # noqa: F401
 
 
 def run(argv: list[str] | None = None) -> int:
