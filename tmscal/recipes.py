@@ -18,6 +18,7 @@ import math
 import operator
 import re
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -28,7 +29,7 @@ from tmscal.errors import ConfigError, NotFoundError
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation",)
+KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy")
 
 
 class Section(BaseModel):
@@ -71,8 +72,18 @@ def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
     return deco
 
 
+@dataclass
+class RunContext:
+    """What a runner gets besides its recipe: progress bars, the executor, the run's artifacts folder, the dataset store."""
+
+    progress: Any = None
+    executor: Any = None
+    artifacts: Path | None = None
+    store: Path | None = None
+
+
 def runner(kind: str):
-    """Function decorator: ``fn(recipe, progress) -> (metrics, document, dataset_info)`` runs ``kind``."""
+    """Function decorator: ``fn(recipe, ctx: RunContext) -> (metrics, document, dataset_info)`` runs ``kind``."""
 
     def deco(fn):
         _RUNNERS[kind] = fn

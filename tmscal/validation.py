@@ -169,6 +169,6 @@ def validate_pi(recipe: PIRecipe, progress: Progress | None = None) -> tuple[dic
 
 
 @runner("pi")
-def run_pi(recipe: PIRecipe, progress: Progress | None = None):
-    metrics, doc, _ = validate_pi(recipe, progress)
+def run_pi(recipe: PIRecipe, ctx):
+    metrics, doc, _ = validate_pi(recipe, ctx.progress)
     return metrics, doc, None

@@ -46,7 +46,8 @@ def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Pat
     return final
 
 
-def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="reports", quiet=False) -> int:
+def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="reports", quiet=False, jobs=1,
+               scheduler=None, store=None) -> int:
     """Load a recipe for ``command``, run its kind's runner in a run directory, check acceptance.
 
     The runner (:func:`tmscal.recipes.runner`) returns ``(metrics, document, dataset_info)``
@@ -55,14 +56,17 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     A :class:`~tmscal.errors.TmscalError` raised by the job still writes the run (status
     ``error``) before it propagates to the CLI's error mapping.
     """
-    from tmscal.recipes import check_acceptance, load_recipe, runner_of
+    from tmscal.parallel import Executor
+    from tmscal.recipes import RunContext, check_acceptance, load_recipe, runner_of
     from tmscal.runs import recipe_info, start_run
 
     recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
     try:
-        metrics, document, dataset_info = runner_of(recipe.kind)(recipe, progress(quiet))
+        with Executor(jobs, scheduler) as executor:
+            ctx = RunContext(progress(quiet), executor, run.artifacts, store)
+            metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
         run.metrics, run.document, run.dataset = metrics, document, dataset_info
         verdicts = check_acceptance(recipe, metrics)
     except TmscalError as exc:

@@ -343,7 +343,7 @@ class SindyModel:
         if self.outputs:
             theta_y = self.output_terms.casadi(scaled)
             for k, name in enumerate(self.output_names):
-                yk = _dot(theta_y, self.output_active[:, k], self.output_coef[:, k])
+                yk = _dot(theta_y, self.output_active[:, k], self.output_coef[self.output_active[:, k], k])
                 r = self._rescale_of(name)
                 yk = (yk - r.offset) / r.factor if r is not None else yk
                 y.append(yk)

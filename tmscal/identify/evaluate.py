@@ -1,0 +1,143 @@
+"""Free runs of identified models over pieces, and the errors tmscal reports for them.
+
+A *switched* model is a dict ``{group: SindyModel}`` with the case attribute that selects the
+group (``None`` for a single global model). Every free run starts from the piece's first
+filtered state, takes its measured inputs and disturbances, and is compared with the **raw**
+measurements. A run that diverges (leaves the state bounds, or becomes non-finite) counts as
+diverged and is left out of the error pools.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tmscal import metrics as M
+from tmscal.identify.pieces import Piece
+from tmscal.identify.sindy_model import SindyModel
+from tmscal.models.simulate import simulate
+
+@dataclass
+class FreeRun:
+    """One piece's free run: status and, if it did not diverge, the simulated states and outputs."""
+
+    name: str
+    status: str
+    t_diverged: float | None = None
+    state_diverged: str | None = None
+    x: np.ndarray | None = None
+    y: np.ndarray | None = None
+    deriv_sse: np.ndarray | None = None  # per state, Σ (f(x, u, d) - ẋ)² over the piece
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def model_for(models: dict, attribute: str | None, piece: Piece) -> SindyModel:
+    """The model of a switched set that applies to ``piece`` (the global one without an attribute)."""
+    if attribute is None or None in models:
+        return models[None]
+    key = piece.attrs.get(attribute)
+    if key not in models:
+        raise KeyError(f"no model for {attribute} = {key!r} (piece {piece.name!r}); models exist for {sorted(map(str, models))}")
+    return models[key]
+
+
+def free_run_batch(job: tuple) -> list[FreeRun]:
+    """Free runs of ``job = (model, pieces)`` (module-level, for the executor; the model's CasADi
+    form is built once per batch)."""
+    model, pieces = job
+    m = model.to_model("free_run")
+    return [free_run(model, p, m) for p in pieces]
+
+
+def free_run(model: SindyModel, piece: Piece, m=None) -> FreeRun:
+    """Free run of one piece (``m``: the model's CasADi form, if already built)."""
+    m = m if m is not None else model.to_model("free_run")
+    res = simulate(m, piece.t, piece.x[0], piece.u, piece.d)
+    deriv = np.sum((model.rhs(piece.x, piece.u, piece.d) - piece.x_dot) ** 2, axis=0) if piece.x_dot is not None else None
+    if not res.success:
+        return FreeRun(piece.name, res.status, res.t_diverged, res.state_diverged, deriv_sse=deriv)
+    y = model.algebraic(res.x, piece.u, piece.d)
+    return FreeRun(piece.name, "ok", x=res.x, y=y, deriv_sse=deriv)
+
+
+@dataclass
+class SetErrors:
+    """Errors of a model over one set of pieces.
+
+    Attributes
+    ----------
+    names : list of str
+        Piece names.
+    status : list of str
+    rmse : dict
+        Channel -> RMSE pooled over the pieces that did not diverge (NaN if all did).
+    smape : dict
+        Channel -> SMAPE (%) pooled likewise (temperatures in K, flows with their floor).
+    case_rmse : ndarray, shape (n_pieces, n_channels)
+        Per piece and channel, NaN where diverged.
+    deriv_rmse : dict
+        State -> RMSE of the fitted right-hand side against the derivative estimates.
+    channels : list of str
+    """
+
+    names: list
+    status: list
+    rmse: dict
+    smape: dict
+    case_rmse: np.ndarray
+    deriv_rmse: dict
+    channels: list
+    diverged: list = field(default_factory=list)
+
+    @property
+    def n_diverged(self) -> int:
+        return len(self.diverged)
+
+
+def errors(pieces: list[Piece], runs: list[FreeRun], states: list[str], outputs: list[str], units: dict) -> SetErrors:
+    """Pool free-run errors of ``runs`` against the raw measurements of ``pieces``."""
+    channels = [*states, *outputs]
+    case_rmse = np.full((len(pieces), len(channels)), np.nan)
+    true, pred = [], []
+    dsse, dn = np.zeros(len(states)), 0
+    for i, (p, r) in enumerate(zip(pieces, runs)):
+        if r.deriv_sse is not None:
+            dsse += r.deriv_sse
+            dn += p.n
+        if not r.ok:
+            continue
+        a, b = np.hstack([p.x_raw, p.y_raw]), np.hstack([r.x, r.y])
+        case_rmse[i] = np.sqrt(np.mean((a - b) ** 2, axis=0))
+        true.append(a)
+        pred.append(b)
+    rmse, smape = {}, {}
+    if true:
+        A, B = np.vstack(true), np.vstack(pred)
+        for k, c in enumerate(channels):
+            rmse[c] = float(M.rmse(A[:, k], B[:, k]))
+            smape[c] = float(M.smape_for_unit(A[:, k], B[:, k], units[c])) if units[c] in _ALLOWED else float(M.smape(A[:, k], B[:, k]))
+    else:
+        rmse = {c: float("nan") for c in channels}
+        smape = {c: float("nan") for c in channels}
+    deriv = {s: float(np.sqrt(dsse[j] / dn)) if dn else float("nan") for j, s in enumerate(states)}
+    return SetErrors([p.name for p in pieces], [r.status for r in runs], rmse, smape, case_rmse, deriv, channels,
+                     [p.name for p, r in zip(pieces, runs) if not r.ok])
+
+
+def _allowed() -> set:
+    from tmscal.data.units import UNITS
+
+    return set(UNITS)
+
+
+_ALLOWED = _allowed()
+
+
+def score(err: SetErrors, scale: dict) -> float:
+    """Selection score: the mean over states of pooled RMSE / the state's training spread."""
+    vals = [err.rmse[s] / scale[s] for s in scale]
+    return float(np.mean(vals)) if vals else float("nan")

@@ -1,0 +1,164 @@
+"""The identification data: a dataset cut into pieces (cases, or time parts of a recording),
+each filtered and differentiated on its own, never across a boundary.
+
+A :class:`Piece` keeps the raw measurements (free-run errors are measured against them) beside
+the filtered states and outputs and the states' time derivatives (what the regression fits).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tmscal.data.dataset import Dataset
+from tmscal.errors import ConfigError, DataError
+from tmscal.identify.splits import SETS, split_cases, split_time
+from tmscal.signals.derivatives import differentiate
+from tmscal.signals.filters import moving_average
+
+
+@dataclass
+class Roles:
+    """Channel names by role, in model order."""
+
+    states: list[str]
+    inputs: list[str]
+    disturbances: list[str]
+    outputs: list[str]
+
+    @property
+    def all(self) -> list[str]:
+        return [*self.states, *self.inputs, *self.disturbances, *self.outputs]
+
+
+@dataclass
+class Piece:
+    """One case, or one time part of a recording.
+
+    Attributes
+    ----------
+    name : str
+    attrs : dict
+        The case's attributes (configuration, climate, ...).
+    t : ndarray, shape (n,)
+        Seconds from the piece's start.
+    x_raw, x : ndarray, shape (n, n_x)
+        Measured and filtered states.
+    x_dot : ndarray, shape (n, n_x)
+        Time derivatives of the filtered states.
+    u : ndarray, shape (n, n_u)
+    d : ndarray, shape (n, n_d)
+    y_raw, y : ndarray, shape (n, n_y)
+        Measured and filtered algebraic outputs.
+    """
+
+    name: str
+    attrs: dict
+    t: np.ndarray
+    x_raw: np.ndarray
+    u: np.ndarray
+    d: np.ndarray
+    y_raw: np.ndarray
+    x: np.ndarray = field(default=None)
+    x_dot: np.ndarray = field(default=None)
+    y: np.ndarray = field(default=None)
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+
+def resolve_roles(ds: Dataset, overrides) -> Roles:
+    """The recipe's channel roles, each defaulting to the dataset's channels of that role.
+
+    Raises
+    ------
+    ConfigError
+        A named channel the dataset does not have, one named twice, or no state.
+    """
+    out = {}
+    for role, ds_role in (("states", "state"), ("inputs", "input"), ("disturbances", "disturbance"), ("outputs", "output")):
+        given = getattr(overrides, role)
+        out[role] = list(given) if given is not None else ds.names_by_role(ds_role)
+    roles = Roles(**out)
+    names = roles.all
+    missing = [n for n in names if n not in ds.channel_names]
+    if missing:
+        raise ConfigError(f"channels {missing} are not in dataset {ds.name!r}; it has {ds.channel_names}")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError(f"channel {dup[0]!r} is given more than one role")
+    if not roles.states:
+        raise ConfigError(f"no states: dataset {ds.name!r} has no channel with role 'state'; set channels.states")
+    return roles
+
+
+def cut(ds: Dataset, roles: Roles, split, seed: int) -> dict[str, list[Piece]]:
+    """The dataset's pieces for train / validation / test (raw arrays only).
+
+    ``split.by = "case"`` deals whole cases (:func:`split_cases`); ``"time"`` cuts every case
+    at the fractions of its length (:func:`split_time`).
+    """
+    cols = roles
+    pieces: dict[str, list[Piece]] = {s: [] for s in SETS}
+    case_ids = ds.case_ids()
+    attrs = [dict(a) for a in ds.cases] if ds.cases else [{} for _ in case_ids]
+    tab = ds.table
+    slices = ds.case_slices()
+
+    def arrays(sl: slice):
+        block = tab.iloc[sl]
+        get = lambda names: block[names].to_numpy(dtype=float) if names else np.zeros((len(block), 0))
+        t = block["t"].to_numpy(dtype=float)
+        return t - t[0], get(cols.states), get(cols.inputs), get(cols.disturbances), get(cols.outputs)
+
+    def piece(name, a, sl):
+        t, x, u, d, y = arrays(sl)
+        for arr, names in ((x, cols.states), (u, cols.inputs), (d, cols.disturbances), (y, cols.outputs)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                r, c = np.argwhere(bad)[0]
+                raise DataError(f"dataset {ds.name!r}, case {name!r}: channel {names[c]!r} is not finite at row {r}")
+        return Piece(name, a, t, x, u, d, y)
+
+    if split.by == "case":
+        assign = split_cases(attrs, split.fractions, split.stratify, seed)
+        for s, idx in assign.items():
+            pieces[s] = [piece(_label(attrs[i], case_ids[i]), attrs[i], slices[i]) for i in idx]
+    else:
+        for i, sl in enumerate(slices):
+            parts = split_time(sl.stop - sl.start, split.fractions)
+            for s, part in parts.items():
+                sub = slice(sl.start + part.start, sl.start + part.stop)
+                pieces[s].append(piece(f"{_label(attrs[i], case_ids[i])}:{s}", attrs[i], sub))
+    return pieces
+
+
+def _label(attrs: dict, case_id) -> str:
+    return str(attrs.get("label", f"case{case_id}"))
+
+
+def preprocess(pieces: list[Piece], roles: Roles, filt, deriv) -> None:
+    """Filter states and outputs and differentiate the filtered states, piece by piece (in place)."""
+    targets = set(filt.channels) if filt.channels is not None else set(roles.states) | set(roles.outputs)
+    unknown = targets - set(roles.states) - set(roles.outputs)
+    if unknown:
+        raise ConfigError(f"filter.channels {sorted(unknown)} are not states or outputs of the recipe")
+
+    def smooth(a, names):
+        if filt.kind == "none" or filt.window == 1 or a.shape[1] == 0:
+            return a.copy()
+        out = a.copy()
+        cols = [k for k, n in enumerate(names) if n in targets]
+        if cols:
+            out[:, cols] = moving_average(a[:, cols], filt.window, filt.kind)
+        return out
+
+    for p in pieces:
+        p.x = smooth(p.x_raw, roles.states)
+        p.y = smooth(p.y_raw, roles.outputs)
+        try:
+            p.x_dot = differentiate(p.x, p.t, deriv.method, **deriv.options)
+        except ValueError as exc:
+            raise DataError(f"piece {p.name!r}: {exc}") from None

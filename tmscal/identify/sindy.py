@@ -1,0 +1,418 @@
+"""``tmscal identify`` with ``kind = "sindy"``: the thesis's pipeline, with stability-aware selection
+and simulation-error refinement.
+
+Stages (each with a progress bar): cut the dataset into train / validation / test pieces;
+filter and differentiate each piece; find fixed relations among the outputs; fit the output
+equations; sweep λ for the state equations; refine each λ's model on training segments;
+free-run every validation piece with the sparse and the refined model of each λ; select, among
+the models that diverge on **no** validation piece, the one with the least validation error
+(fewer terms on a tie); do the same per configuration when the recipe asks, and keep the
+better of global and switched models; free-run the test pieces, and the pieces of the
+``[evaluate]`` datasets. Test errors are reported, never used to choose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tmscal.data import store
+from tmscal.errors import ConfigError, TmscalError
+from tmscal.identify import evaluate as E
+from tmscal.identify import structure as S
+from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles
+from tmscal.identify.refine import Case, refine
+from tmscal.identify.sindy_model import SindyModel
+from tmscal.identify.sindy_recipe import SindyRecipe
+from tmscal.identify.sparse_fit import FitSetup, build_library, canonical_units, fit_models, is_flow, is_temperature, rescales_for
+from tmscal.parallel import Executor
+from tmscal.progress import of
+from tmscal.recipes import apply_overrides, runner
+
+
+@dataclass
+class Option:
+    """One model of the sweep for one group: a λ, sparse or refined, and its validation errors."""
+
+    group: object
+    threshold: float
+    stage: str  # "sparse" | "refined"
+    model: SindyModel
+    runs: list
+    n_diverged: int
+    score: float
+    n_active: int
+    refine: dict | None = None
+
+    @property
+    def key(self):
+        return (self.n_diverged, self.score if np.isfinite(self.score) else np.inf, self.n_active)
+
+
+@dataclass
+class Selection:
+    """The chosen model set of one candidate kind (global or per configuration)."""
+
+    kind: str
+    models: dict
+    options: dict  # group -> chosen Option
+    validation: E.SetErrors
+    score: float
+
+    @property
+    def key(self):
+        return (self.validation.n_diverged, self.score if np.isfinite(self.score) else np.inf,
+                sum(m.n_active for m in self.models.values()))
+
+
+@dataclass
+class SindyResult:
+    """Everything a SINDy run found (the report and the metrics are built from it)."""
+
+    recipe: SindyRecipe
+    dataset: object
+    roles: object
+    units: dict
+    pieces: dict
+    setup: FitSetup
+    sweep: list  # all Options of all candidate kinds, for the tables
+    candidates: list  # Selection per kind
+    selected: Selection
+    attribute: str | None
+    sets: dict  # "train" / "validation" / "test" -> SetErrors
+    extrapolation: dict = field(default_factory=dict)
+    comparison: list = field(default_factory=list)
+    relations: list = field(default_factory=list)
+    correlation: tuple | None = None
+    reduction: object = None
+    output_thresholds: dict = field(default_factory=dict)
+    stage_s: dict = field(default_factory=dict)
+    state_scale: dict = field(default_factory=dict)
+
+
+def _refine_and_validate(job: tuple) -> list[Option]:
+    """Refine one sparse model and free-run the validation pieces with both versions."""
+    group, threshold, model, cases, validation, spec, seed = job
+    out = []
+    sparse_runs = E.free_run_batch((model, validation))
+    out.append(_option(group, threshold, "sparse", model, sparse_runs))
+    if spec.enabled and model.n_active and cases:
+        dt = float(cases[0].t[1] - cases[0].t[0])
+        try:
+            res = refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
+                         n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
+        except TmscalError as exc:
+            out[0].refine = {"status": "failed", "message": str(exc)}
+        else:
+            info = res.to_dict()
+            runs = E.free_run_batch((res.model, validation))
+            out.append(_option(group, threshold, "refined", res.model, runs, info))
+            out[0].refine = info
+    return out
+
+
+def _option(group, threshold, stage, model, runs, info=None) -> Option:
+    return Option(group, threshold, stage, model, runs, sum(not r.ok for r in runs), float("nan"), model.n_active, info)
+
+
+def _cases(pieces: list[Piece], limit: int, seed: int) -> list[Case]:
+    rng = np.random.default_rng(seed)
+    idx = sorted(rng.choice(len(pieces), size=min(limit, len(pieces)), replace=False)) if pieces else []
+    return [Case(pieces[i].t, pieces[i].x, pieces[i].u, pieces[i].d, pieces[i].name) for i in idx]
+
+
+REFINE_MAX_CASES = 60
+"""Training pieces the refinement draws its segments from (all when fewer)."""
+
+
+def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale):
+    models, fits, out_thr = fit_models(setup, train, validation)
+    cases = _cases(train, REFINE_MAX_CASES, recipe.seed)
+    jobs = [(group, t, m, cases, validation, recipe.refine, recipe.seed) for t, m in zip(recipe.optimizer.thresholds, models)]
+    label = "λ sweep" if group is None else f"λ sweep [{group}]"
+    options = [o for batch in executor.map(_refine_and_validate, jobs, progress, label) for o in batch]
+    for o in options:
+        o.score = E.score(E.errors(validation, o.runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
+    return options, out_thr
+
+
+def _select(kind, groups, options_by_group, validation_by_group, setup, scale) -> Selection:
+    chosen = {g: min(options_by_group[g], key=lambda o: o.key) for g in groups}
+    pieces = [p for g in groups for p in validation_by_group[g]]
+    runs = [r for g in groups for r in chosen[g].runs]
+    err = E.errors(pieces, runs, setup.roles.states, setup.roles.outputs, setup.units)
+    return Selection(kind, {g: o.model for g, o in chosen.items()}, chosen, err, E.score(err, scale))
+
+
+def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: Executor, progress, scale):
+    """Sweep, refine, validate and select over the recipe's candidate kinds."""
+    sweep, candidates, out_thr = [], [], {}
+    train, val = pieces["train"], pieces["validation"]
+    for kind in recipe.models.candidates:
+        if kind == "global":
+            groups = [None]
+            tr, va = {None: train}, {None: val}
+        else:
+            attr = recipe.models.attribute
+            missing = [p.name for p in train + val if attr not in p.attrs]
+            if missing:
+                raise ConfigError(f"models.candidates has per_configuration, but case {missing[0]!r} has no attribute {attr!r}")
+            groups = sorted({p.attrs[attr] for p in train})
+            tr = {g: [p for p in train if p.attrs[attr] == g] for g in groups}
+            va = {g: [p for p in val if p.attrs[attr] == g] for g in groups}
+            lonely = [g for g in groups if not va[g]]
+            if lonely:
+                raise ConfigError(f"per_configuration: no validation case for {attr} = {lonely[0]!r}")
+        opts = {}
+        for g in groups:
+            opts[g], out_thr[g] = _sweep_group(setup, g, tr[g], va[g], recipe, executor, progress, scale)
+            sweep += opts[g]
+        candidates.append(_select(kind, groups, opts, va, setup, scale))
+    best = min(candidates, key=lambda c: c.key)
+    return best, candidates, sweep, out_thr
+
+
+def _evaluate(models, attribute, pieces, setup, executor, progress, label) -> E.SetErrors:
+    groups: dict = {}
+    for i, p in enumerate(pieces):
+        groups.setdefault(id(E.model_for(models, attribute, p)), []).append(i)
+    jobs, order = [], []
+    n_batches = max(1, 2 * executor.jobs)
+    for idx in groups.values():
+        m = E.model_for(models, attribute, pieces[idx[0]])
+        for chunk in np.array_split(np.array(idx), min(n_batches, len(idx))):
+            jobs.append((m, [pieces[i] for i in chunk]))
+            order += list(chunk)
+    runs_nested = executor.map(E.free_run_batch, jobs, progress, label)
+    runs = [None] * len(pieces)
+    for i, r in zip(order, (r for batch in runs_nested for r in batch)):
+        runs[i] = r
+    return E.errors(pieces, runs, setup.roles.states, setup.roles.outputs, setup.units)
+
+
+def _structure(recipe, roles, pieces):
+    train = pieces["train"]
+    relations = []
+    if recipe.structure.relations and roles.outputs:
+        Y = np.vstack([p.y_raw for p in train])
+        relations = S.find_linear_relations(Y, roles.outputs, min_r2=recipe.structure.min_r2)
+    names = [*roles.states, *roles.outputs]
+    X = np.vstack([np.hstack([p.x_raw, p.y_raw]) for p in train])
+    corr = S.correlation_matrix(X, names)
+    reduction = None
+    if len(roles.states) > 1:
+        reduction = S.reduce_states(np.vstack([p.x_raw for p in train]), roles.states,
+                                    threshold=recipe.structure.reduce_threshold,
+                                    X_eval=np.vstack([p.x_raw for p in pieces["validation"]]))
+    return relations, corr, reduction
+
+
+def _setup(recipe: SindyRecipe, ds, roles, train, relations) -> FitSetup:
+    units = canonical_units(ds, roles)
+    xud = [*roles.states, *roles.inputs, *roles.disturbances]
+    library = build_library(recipe.library, [*xud, *roles.outputs], xud)
+    output_library = build_library(recipe.output_library, xud, xud)
+    return FitSetup(
+        roles=roles, units=units, library=library, output_library=output_library,
+        rescales=rescales_for(recipe.scaling, roles, units, train), optimizer=recipe.optimizer,
+        normalize_columns=recipe.scaling.normalize_columns, normalize_targets=recipe.scaling.normalize_targets,
+        relations=relations if recipe.structure.use_relations else [],
+    )
+
+
+def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=None, *, compare: bool = True, store_dir=None) -> SindyResult:
+    """Run the whole pipeline of ``recipe``.
+
+    Parameters
+    ----------
+    recipe : SindyRecipe
+    executor : Executor, optional
+        Runs the λ sweep's refinement and free runs, and the test free runs (serial by default).
+    progress : Progress, optional
+    compare : bool
+        Also fit the recipe's ``[[compare]]`` variants.
+    store_dir : path, optional
+        The dataset store (default: the working store, then the shipped datasets).
+
+    Returns
+    -------
+    SindyResult
+    """
+    executor = executor or Executor()
+    stage_s = {}
+    t0 = time.perf_counter()
+    if not recipe.dataset:
+        raise ConfigError(f"recipe {recipe.name!r} names no dataset; give --dataset NAME")
+    ds = store.load(recipe.dataset, store_dir)
+    roles = resolve_roles(ds, recipe.channels)
+    pieces = cut(ds, roles, recipe.split, recipe.seed)
+    with of(progress).task("filter and derivatives", total=3) as advance:
+        for s in ("train", "validation", "test"):
+            preprocess(pieces[s], roles, recipe.filter, recipe.derivatives)
+            advance(1)
+    stage_s["preprocess"] = time.perf_counter() - t0
+    relations, corr, reduction = _structure(recipe, roles, pieces)
+    setup = _setup(recipe, ds, roles, pieces["train"], relations)
+    train_x = np.vstack([p.x_raw for p in pieces["train"]])
+    spread = train_x.std(axis=0)
+    scale = {s: float(spread[j]) if spread[j] > 0 else 1.0 for j, s in enumerate(roles.states)}
+
+    t1 = time.perf_counter()
+    best, candidates, sweep, out_thr = select_model(recipe, setup, pieces, executor, progress, scale)
+    stage_s["select"] = time.perf_counter() - t1
+    attribute = None if best.kind == "global" else recipe.models.attribute
+
+    t2 = time.perf_counter()
+    sets = {"validation": best.validation}
+    for s in ("test", "train"):
+        sets[s] = _evaluate(best.models, attribute, pieces[s], setup, executor, progress, f"free run: {s}")
+    stage_s["evaluate"] = time.perf_counter() - t2
+
+    result = SindyResult(recipe, ds, roles, setup.units, pieces, setup, sweep, candidates, best, attribute, sets,
+                         relations=relations, correlation=corr, reduction=reduction, output_thresholds=out_thr,
+                         state_scale=scale)
+    t3 = time.perf_counter()
+    for name in recipe.evaluate.datasets:
+        result.extrapolation[name] = evaluate_on(result, name, executor, progress, store_dir)
+    stage_s["extrapolation"] = time.perf_counter() - t3
+    if compare:
+        t4 = time.perf_counter()
+        result.comparison = [compare_variant(recipe, v, executor, progress, store_dir) for v in recipe.compare]
+        stage_s["compare"] = time.perf_counter() - t4
+    stage_s["total"] = time.perf_counter() - t0
+    result.stage_s = stage_s
+    return result
+
+
+def evaluate_on(result: SindyResult, name: str, executor, progress, store_dir=None) -> E.SetErrors:
+    """Free-run the selected model on every case of dataset ``name`` (fitted elsewhere)."""
+    ds = store.load(name, store_dir)
+    roles = result.roles
+    missing = [c for c in roles.all if c not in ds.channel_names]
+    if missing:
+        raise ConfigError(f"[evaluate] dataset {name!r} lacks the model's channels {missing}")
+    for c in roles.all:
+        if ds.channel(c).unit != result.units[c]:
+            raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the model's in {result.units[c]}")
+    pieces = _whole_cases(ds, roles)
+    preprocess(pieces, roles, result.recipe.filter, result.recipe.derivatives)
+    return _evaluate(result.selected.models, result.attribute, pieces, result.setup, executor, progress, f"free run: {name}")
+
+
+def _whole_cases(ds, roles) -> list[Piece]:
+    from tmscal.identify.pieces import _label
+
+    out = []
+    attrs = ds.cases or [{} for _ in ds.case_ids()]
+    for a, cid, sl in zip(attrs, ds.case_ids(), ds.case_slices()):
+        block = ds.table.iloc[sl]
+        get = lambda names: block[names].to_numpy(dtype=float) if names else np.zeros((len(block), 0))
+        t = block["t"].to_numpy(dtype=float)
+        out.append(Piece(_label(a, cid), dict(a), t - t[0], get(roles.states), get(roles.inputs), get(roles.disturbances), get(roles.outputs)))
+    return out
+
+
+def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=None) -> dict:
+    """Fit a ``[[compare]]`` variant of ``recipe`` on the same split; its validation and test errors."""
+    data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance"})
+    data = apply_overrides(data, [f"{k}={_literal(v)}" for k, v in variant.set.items()])
+    try:
+        vr = SindyRecipe.model_validate({**data, "compare": [], "evaluate": {"datasets": []}})
+    except Exception as exc:
+        raise ConfigError(f"[[compare]] {variant.name!r}: {exc}") from None
+    vr.name = f"{recipe.name}:{variant.name}"
+    res = identify(vr, executor, progress, compare=False, store_dir=store_dir)
+    row = {"name": variant.name, "set": variant.set}
+    row.update(headline(res))
+    return row
+
+
+def _literal(v) -> str:
+    import json
+
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_literal(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_literal(x)}" for k, x in v.items()) + "}"
+    return repr(v)
+
+
+def _pooled(err: E.SetErrors, channels: list[str], what: str) -> tuple[float, float]:
+    vals = [getattr(err, what)[c] for c in channels]
+    vals = [v for v in vals if np.isfinite(v)]
+    return (float(np.mean(vals)), float(np.max(vals))) if vals else (float("nan"), float("nan"))
+
+
+def set_summary(err: E.SetErrors, units: dict) -> dict:
+    """Top-level figures of one set: temperatures' RMSE (mean, max), flows' SMAPE, divergences."""
+    temps = [c for c in err.channels if is_temperature(units[c])]
+    flows = [c for c in err.channels if is_flow(units[c])]
+    mean_t, max_t = _pooled(err, temps, "rmse")
+    mean_f, max_f = _pooled(err, flows, "smape")
+    worst = None
+    if np.isfinite(err.case_rmse).any() and temps:
+        cols = [err.channels.index(c) for c in temps]
+        sub = np.where(np.isfinite(err.case_rmse[:, cols]), err.case_rmse[:, cols], -np.inf)
+        i, j = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        worst = {"case": err.names[i], "channel": temps[j], "rmse": float(sub[i, j])}
+    return {"mean_sim_rmse_temperature": mean_t, "max_sim_rmse_temperature": max_t,
+            "mean_sim_smape_flow": mean_f, "max_sim_smape_flow": max_f,
+            "n_diverged": err.n_diverged, "n_cases": len(err.names), "worst_case_temperature": worst}
+
+
+def headline(res: SindyResult) -> dict:
+    """The selection and the headline errors (also one row of the model comparison)."""
+    test, val = set_summary(res.sets["test"], res.units), set_summary(res.sets["validation"], res.units)
+    sel = res.selected
+    return {
+        "model_selected": sel.kind,
+        "lambda_selected": {str(g): o.threshold for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].threshold,
+        "stage_selected": {str(g): o.stage for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].stage,
+        "n_active_terms": int(sum(m.n_active for m in sel.models.values())),
+        "validation_score": sel.score,
+        "mean_test_sim_rmse_temperature": test["mean_sim_rmse_temperature"],
+        "max_test_sim_rmse_temperature": test["max_sim_rmse_temperature"],
+        "mean_test_sim_smape_flow": test["mean_sim_smape_flow"],
+        "n_diverged_test": test["n_diverged"],
+        "n_diverged_validation": val["n_diverged"],
+        "mean_validation_sim_rmse_temperature": val["mean_sim_rmse_temperature"],
+    }
+
+
+def metrics(res: SindyResult) -> dict:
+    """``summary.json`` metrics (the keys issue 5 names, and the per-channel figures)."""
+    out = headline(res)
+    out["states"] = {}
+    for c in [*res.roles.states, *res.roles.outputs]:
+        entry = {}
+        for s, err in res.sets.items():
+            pre = {"validation": "validation", "test": "test", "train": "train"}[s]
+            entry[f"{pre}_sim_rmse"] = err.rmse[c]
+            entry[f"{pre}_sim_smape"] = err.smape[c]
+            if c in err.deriv_rmse:
+                entry[f"{pre}_deriv_rmse"] = err.deriv_rmse[c]
+        out["states"][c] = entry
+    out["sets"] = {s: set_summary(err, res.units) for s, err in res.sets.items()}
+    out["extrapolation"] = {n: set_summary(err, res.units) for n, err in res.extrapolation.items()}
+    out["relations"] = [r.text() for r in res.relations]
+    out["comparison"] = {row["name"]: {k: v for k, v in row.items() if k not in ("name", "set")} for row in res.comparison}
+    out["wall_s"] = res.stage_s
+    return out
+
+
+@runner("sindy")
+def run_sindy(recipe: SindyRecipe, ctx):
+    """The ``sindy`` runner: identify, save the selected models, build the report."""
+    from tmscal.identify.sindy_report import document
+
+    res = identify(recipe, ctx.executor, ctx.progress, store_dir=ctx.store)
+    if ctx.artifacts is not None:
+        for g, m in res.selected.models.items():
+            m.save(ctx.artifacts / ("model.json" if g is None else f"model-{g}.json"))
+    return metrics(res), document(res), {"name": res.dataset.name, "sha256": res.dataset.content_sha256()}

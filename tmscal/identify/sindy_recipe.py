@@ -1,0 +1,158 @@
+"""The ``kind = "sindy"`` recipe of ``tmscal identify``: every step of the pipeline, selectable.
+
+Sections (all optional except what the dataset cannot supply)::
+
+    kind = "sindy"
+    dataset = "bev"
+    [channels]        states / inputs / disturbances / outputs (default: the dataset's roles)
+    [filter]          moving average: kind "none" | "forward" (eq. 3.2) | "centred", window
+    [scaling]         zscore (eq. 3.3), rescale per channel, normalize_columns
+    [derivatives]     method "central" | "smoothed_fd" | "spline" | "spectral", options
+    [library]         polynomial degree (0-2) over [x, u, d], inverse terms, term families
+    [output_library]  the same for the algebraic outputs y = g(x, u, d)
+    [optimizer]       "stlsq" with a λ sweep (thresholds), or "lasso"
+    [split]           by "case" (stratified 60/20/20) or "time" (leading part to fit)
+    [refine]          simulation-error refinement on training segments
+    [models]          "global", "per_configuration" or both (chosen on validation)
+    [structure]       fixed linear relations among outputs, correlation, state reduction
+    [[compare]]       variants of this recipe (``--set``-style overrides) fitted on the same split
+    [evaluate]        other datasets to free-run the selected model on
+
+Thresholds: with ``normalize_columns`` (default) each library column is divided by its norm
+``‖θ_j‖ = √N·rms(θ_j)``, and with ``normalize_targets`` (default) each target by its rms, so
+a threshold ``c`` of the recipe means "drop a term whose contribution has an rms below ``c``
+times the target's rms"; the λ handed to STLSQ is ``c·√N`` (pysindy's ``normalize_columns``
+convention, which scales with √N) and is reported beside ``c``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from tmscal.recipes import Recipe, Section, register
+
+
+class FilterSpec(Section):
+    kind: Literal["none", "forward", "centred"] = "none"
+    window: int = Field(default=1, ge=1)
+    channels: list[str] | None = Field(default=None, description="default: states and outputs")
+
+    @model_validator(mode="after")
+    def _odd_centred(self):
+        if self.kind == "centred" and self.window % 2 == 0:
+            raise ValueError(f"a centred moving average needs an odd window, got {self.window}")
+        return self
+
+
+class RescaleSpec(Section):
+    factor: float | None = None
+    offset: float = 0.0
+    unit: str | None = Field(default=None, description="target unit; with factor None, derived from the channel's unit")
+
+    @model_validator(mode="after")
+    def _factor_or_unit(self):
+        if self.factor is None and self.unit is None:
+            raise ValueError("a rescale needs a factor (with the unit it yields) or a target unit")
+        if self.factor is not None and self.factor == 0:
+            raise ValueError("a rescale factor must be nonzero")
+        return self
+
+
+class ScalingSpec(Section):
+    zscore: bool = False
+    rescale: dict[str, RescaleSpec] = Field(default_factory=dict)
+    normalize_columns: bool = True
+    normalize_targets: bool = True
+
+
+class DerivativeSpec(Section):
+    method: Literal["central", "smoothed_fd", "spline", "spectral"] = "central"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class InverseSpec(Section):
+    vars: list[str]
+    offset: float | None = None
+    floor: float | None = None
+
+
+class LibrarySpec(Section):
+    degree: int = Field(default=2, ge=0, le=2)
+    vars: list[str] | None = Field(default=None, description="variables of the polynomial terms; default all of x, u, d")
+    include_bias: bool = True
+    inverse: list[InverseSpec] = Field(default_factory=list)
+    families: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class OptimizerSpec(Section):
+    method: Literal["stlsq", "lasso"] = "stlsq"
+    thresholds: list[float] = Field(default_factory=lambda: [0.002, 0.005, 0.01, 0.02, 0.05])
+    alpha: float = Field(default=0.05, ge=0)
+    max_iter: int = Field(default=20, ge=1)
+
+    @field_validator("thresholds")
+    @classmethod
+    def _positive(cls, v):
+        if not v or any(not x > 0 for x in v):
+            raise ValueError("thresholds must be a non-empty list of positive numbers")
+        return sorted(v)
+
+
+class SplitSpec(Section):
+    by: Literal["case", "time"] = "case"
+    fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
+    stratify: list[str] = Field(default_factory=lambda: ["configuration", "climate"])
+
+    @field_validator("fractions")
+    @classmethod
+    def _sum_one(cls, v):
+        if any(f <= 0 for f in v) or abs(sum(v) - 1) > 1e-9:
+            raise ValueError(f"split fractions must be three positive numbers summing to 1, got {list(v)}")
+        return v
+
+
+class RefineSpec(Section):
+    enabled: bool = True
+    segment_s: float = Field(default=120.0, gt=0)
+    n_segments: int = Field(default=150, ge=1)
+    max_iter: int = Field(default=30, ge=1)
+    ridge: float = Field(default=1e-4, ge=0)
+
+
+class ModelsSpec(Section):
+    candidates: list[Literal["global", "per_configuration"]] = Field(default_factory=lambda: ["global"])
+    attribute: str = "configuration"
+
+
+class StructureSpec(Section):
+    relations: bool = True
+    use_relations: bool = True
+    min_r2: float = Field(default=0.995, gt=0, le=1)
+    reduce_threshold: float = Field(default=0.98, gt=0, le=1)
+
+
+class CompareSpec(Section):
+    name: str
+    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
+
+
+class EvaluateSpec(Section):
+    datasets: list[str] = Field(default_factory=list)
+
+
+@register("sindy", "identify")
+class SindyRecipe(Recipe):
+    filter: FilterSpec = Field(default_factory=FilterSpec)
+    scaling: ScalingSpec = Field(default_factory=ScalingSpec)
+    derivatives: DerivativeSpec = Field(default_factory=DerivativeSpec)
+    library: LibrarySpec = Field(default_factory=LibrarySpec)
+    output_library: LibrarySpec = Field(default_factory=lambda: LibrarySpec(degree=1))
+    optimizer: OptimizerSpec = Field(default_factory=OptimizerSpec)
+    split: SplitSpec = Field(default_factory=SplitSpec)
+    refine: RefineSpec = Field(default_factory=RefineSpec)
+    models: ModelsSpec = Field(default_factory=ModelsSpec)
+    structure: StructureSpec = Field(default_factory=StructureSpec)
+    compare: list[CompareSpec] = Field(default_factory=list)
+    evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)

@@ -1,0 +1,248 @@
+"""The sparse regressions of the pipeline: algebraic outputs, then state derivatives, one model per λ.
+
+Both regressions work from the Gram ``ΘᵀΘ`` accumulated piece by piece
+(:mod:`tmscal.identify.gram`), so Θ is never held whole. The state library reads the outputs
+as the *output equations predict them* (noise-free, and exactly what the model sees in free
+run), not as measured.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tmscal.data import units as UN
+from tmscal.errors import ConfigError
+from tmscal.identify import terms as T
+from tmscal.identify.gram import Gram, SparseFit, accumulate_gram, lasso_gram, stlsq_sweep
+from tmscal.identify.pieces import Piece, Roles
+from tmscal.identify.sindy_model import SindyModel
+from tmscal.models.protocol import Signal
+from tmscal.signals.scaling import ChannelRescale
+
+
+@dataclass
+class FitSetup:
+    """What a fit needs besides the data: channels, libraries, rescales, optimiser settings."""
+
+    roles: Roles
+    units: dict
+    library: T.Library
+    output_library: T.Library
+    rescales: list
+    optimizer: object
+    normalize_columns: bool
+    normalize_targets: bool
+    relations: list  # LinearRelation among outputs: dependent outputs are reconstructed
+
+
+def build_library(spec, variables: list[str], default_vars: list[str]) -> T.Library:
+    """A library from a recipe's ``[library]`` table over ``variables``."""
+    fams = []
+    pvars = spec.vars if spec.vars is not None else default_vars
+    unknown = sorted(set(pvars) - set(variables))
+    if unknown:
+        raise ConfigError(f"library.vars {unknown} are not channels of the model ({variables})")
+    if spec.degree > 0 or spec.include_bias:
+        fams.append(T.polynomial(pvars, spec.degree, spec.include_bias) if spec.degree > 0 else [T.ONE])
+    for inv in spec.inverse:
+        fams.append(T.inverse(inv.vars, inv.offset, inv.floor))
+    for fam in spec.families:
+        fams.append(T.family_from_spec(fam))
+    lib = T.library(variables, T.combine(*fams))
+    unused = sorted(set(lib.used_variables) - set(variables))
+    if unused:
+        raise ConfigError(f"library terms read {unused}, which are not channels of the model ({variables})")
+    return lib
+
+
+def rescales_for(recipe_scaling, roles: Roles, units: dict, train: list[Piece]) -> list[ChannelRescale]:
+    """Explicit per-channel rescales, then the z-score (eq. 3.3, fitted on training pieces) on top."""
+    out = {}
+    for name, r in recipe_scaling.rescale.items():
+        if name not in roles.all:
+            raise ConfigError(f"scaling.rescale.{name}: not a channel of the recipe ({roles.all})")
+        if r.factor is None:
+            out[name] = ChannelRescale.between_units(name, units[name], r.unit)
+        else:
+            out[name] = ChannelRescale(name, r.factor, r.offset, r.unit or f"{units[name]}×{r.factor:g}")
+    if recipe_scaling.zscore:
+        data = _stack(train, roles)
+        for k, name in enumerate(roles.all):
+            prior = out.get(name, ChannelRescale(name, 1.0, 0.0, units[name]))
+            v = prior.apply(data[:, k])
+            mu, sd = float(v.mean()), float(v.std())
+            if sd == 0:
+                continue  # a constant channel stays as it is
+            out[name] = ChannelRescale(name, prior.factor / sd, (prior.offset - mu) / sd, "z")
+    return [out[n] for n in roles.all if n in out]
+
+
+def _stack(pieces: list[Piece], roles: Roles) -> np.ndarray:
+    return np.vstack([np.hstack([p.x, p.u, p.d, p.y]) for p in pieces])
+
+
+def _scaled_cols(names: list[str], arrays: list[np.ndarray], rescales) -> dict:
+    r = {s.channel: s for s in rescales}
+    cols = {}
+    for names_k, a in zip(names, arrays):
+        for j, n in enumerate(names_k):
+            cols[n] = r[n].apply(a[:, j]) if n in r else a[:, j]
+    return cols
+
+
+def _theta(lib: T.Library, cols: dict) -> np.ndarray:
+    n = len(next(iter(cols.values())))
+    Z = np.column_stack([cols[v] for v in lib.variables]) if lib.variables else np.zeros((n, 0))
+    return lib.evaluate(Z)
+
+
+def _sweep(gram: Gram, thresholds, setup: FitSetup) -> list[SparseFit]:
+    # a term that is zero on every sample (a valve a configuration never opens) cannot be
+    # normalised or fitted: it is left out, its coefficient stays zero
+    live = np.diag(gram.G) > 0
+    if not live.all():
+        sub = Gram(gram.G[np.ix_(live, live)], gram.b[live], gram.yy, gram.n_samples)
+        fits = _sweep(sub, thresholds, setup)
+        for f in fits:
+            coef = np.zeros((f.coef.shape[0], live.size))
+            coef[:, live] = f.coef
+            support = np.zeros(coef.shape, dtype=bool)
+            support[:, live] = f.support
+            f.coef, f.support = coef, support
+        return fits
+    b = gram.b.copy()
+    scale = np.ones(b.shape[1])
+    if setup.normalize_targets:
+        # the rms of what the library can explain (its least-squares fit), not of the noisy
+        # target: a slow state's derivative is mostly noise, and would lose every term
+        norms = np.sqrt(np.diag(gram.G))
+        Gn = gram.G / np.outer(norms, norms)
+        xi = np.linalg.lstsq(Gn, gram.b / norms[:, None], rcond=None)[0]
+        scale = np.sqrt(np.maximum(np.einsum("pi,pq,qi->i", xi, Gn, xi), 0) / gram.n_samples)
+        scale = np.where(scale > 0, scale, 1.0)
+        b = b / scale
+    opt = setup.optimizer
+    root_n = np.sqrt(gram.n_samples)
+    if opt.method == "stlsq":
+        fits = stlsq_sweep(gram.G, b, gram.n_samples, [c * root_n for c in thresholds], opt.alpha,
+                           max_iter=opt.max_iter, normalize_columns=setup.normalize_columns)
+    else:
+        fits = [lasso_gram(gram.G, b, gram.n_samples, c, normalize_columns=setup.normalize_columns, unbias=True) for c in thresholds]
+    for f in fits:
+        f.coef = f.coef * scale[:, None]
+    return fits
+
+
+def _gram(pieces, theta_of, target_of) -> Gram:
+    return accumulate_gram((theta_of(p), target_of(p)) for p in pieces)
+
+
+def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Output equations: per output, the λ of the sweep with the least validation RMSE.
+
+    Returns
+    -------
+    coef : ndarray, shape (n_terms_y, n_y)
+    active : ndarray of bool, same shape
+    chosen : list of float
+        The threshold chosen per output (NaN for an output reconstructed from a relation).
+    """
+    roles, lib = setup.roles, setup.output_library
+    ny = len(roles.outputs)
+    coef = np.zeros((len(lib), ny))
+    chosen = [float("nan")] * ny
+    if ny == 0:
+        return coef, coef.astype(bool), chosen
+    dependent = {r.target: r for r in setup.relations}
+    fit_idx = [k for k, n in enumerate(roles.outputs) if n not in dependent]
+    resc = {r.channel: r for r in setup.rescales}
+
+    def theta_of(p):
+        return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
+
+    def target_of(p):
+        cols = _scaled_cols([roles.outputs], [p.y], setup.rescales)
+        return np.column_stack([cols[roles.outputs[k]] for k in fit_idx])
+
+    thresholds = setup.optimizer.thresholds
+    fits = _sweep(_gram(train, theta_of, target_of), thresholds, setup)
+    val_theta = [theta_of(p) for p in validation]
+    val_target = [target_of(p) for p in validation]
+    for j, k in enumerate(fit_idx):
+        errs = [sum(float(np.sum((th @ f.coef[j] - tg[:, j]) ** 2)) for th, tg in zip(val_theta, val_target)) for f in fits]
+        best = int(np.argmin(errs))
+        coef[:, k] = fits[best].coef[j]
+        chosen[k] = float(thresholds[best])
+    # a dependent output's equation is its relation applied to the independent outputs' equations
+    for k, name in enumerate(roles.outputs):
+        rel = dependent.get(name)
+        if rel is None:
+            continue
+        if any(n in resc for n in (name, *rel.coefs)):
+            raise ConfigError(f"output {name!r} is reconstructed from {sorted(rel.coefs)}: rescale none of them, or set structure.use_relations = false")
+        coef[:, k] = sum(c * coef[:, roles.outputs.index(n)] for n, c in rel.coefs.items())
+    return coef, coef != 0, chosen
+
+
+def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray) -> list[SparseFit]:
+    """State equations, one :class:`SparseFit` per threshold (``coef`` shape (n_x, n_terms))."""
+    roles, lib = setup.roles, setup.library
+    probe = _model(setup, np.zeros((len(lib), len(roles.states))), out_coef, {})
+
+    def theta_of(p):
+        y_hat = probe.algebraic(p.x, p.u, p.d)
+        cols = _scaled_cols([roles.states, roles.inputs, roles.disturbances, roles.outputs], [p.x, p.u, p.d, y_hat], setup.rescales)
+        return _theta(lib, cols)
+
+    resc = {r.channel: r for r in setup.rescales}
+    factor = np.array([resc[n].factor if n in resc else 1.0 for n in roles.states])
+    return _sweep(_gram(train, theta_of, lambda p: p.x_dot * factor), setup.optimizer.thresholds, setup)
+
+
+def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
+    roles, units = setup.roles, setup.units
+    sig = lambda names: [Signal(n, units[n]) for n in names]
+    return SindyModel(
+        terms=setup.library, coef=coef, states=sig(roles.states), inputs=sig(roles.inputs),
+        disturbances=sig(roles.disturbances), outputs=sig(roles.outputs), output_terms=setup.output_library,
+        output_coef=out_coef, rescales=setup.rescales, meta=meta,
+    )
+
+
+def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> tuple[list[SindyModel], list[SparseFit], list[float]]:
+    """One model per threshold of the sweep, with the outputs fitted once.
+
+    Returns
+    -------
+    models : list of SindyModel
+    fits : list of SparseFit
+        The state regressions, same order.
+    output_thresholds : list of float
+    """
+    out_coef, _, chosen = fit_outputs(setup, train, validation)
+    fits = fit_states(setup, train, out_coef)
+    models = [
+        _model(setup, f.coef.T, out_coef, {"threshold": t, "lambda": f.threshold, "optimizer": f.to_dict()})
+        for t, f in zip(setup.optimizer.thresholds, fits)
+    ]
+    return models, fits, chosen
+
+
+def canonical_units(ds, roles: Roles) -> dict:
+    """Unit of each channel of the recipe, as the dataset states it."""
+    return {n: ds.channel(n).unit for n in roles.all}
+
+
+def quantity(unit: str) -> str:
+    """The quantity of an allow-list unit (``"temperature"``, ``"volume_flow"``, ...), "" if unknown."""
+    return UN.UNITS[unit].quantity if unit in UN.UNITS else ""
+
+
+def is_temperature(unit: str) -> bool:
+    return quantity(unit) == "temperature"
+
+
+def is_flow(unit: str) -> bool:
+    return quantity(unit) in ("volume_flow", "mass_flow")
