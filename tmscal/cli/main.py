@@ -63,12 +63,13 @@ def run(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         typer.echo(f"error: {exc}", err=True)
         return exc.exit_code
-    except click.exceptions.Exit as exc:
+    except (click.exceptions.Exit, typer.Exit) as exc:
         return exc.exit_code
-    except click.exceptions.Abort:
+    except (click.exceptions.Abort, typer.Abort):
         typer.echo("interrupted", err=True)
         return EXIT_INTERRUPTED
-    except click.ClickException as exc:
+    except (click.ClickException, typer.TyperException) as exc:
+        # typer >= 0.29 raises its own copy of click's usage errors (TyperException)
         exc.show()
         return EXIT_USAGE
     except KeyboardInterrupt:

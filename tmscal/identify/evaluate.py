@@ -141,3 +141,43 @@ def score(err: SetErrors, scale: dict) -> float:
     """Selection score: the mean over states of pooled RMSE / the state's training spread."""
     vals = [err.rmse[s] / scale[s] for s in scale]
     return float(np.mean(vals)) if vals else float("nan")
+
+
+def decoupled(model: SindyModel, j: int) -> SindyModel:
+    """State ``j``'s equation alone, the other states read as measured disturbances."""
+    others = [s for k, s in enumerate(model.states) if k != j]
+    return SindyModel(
+        terms=model.terms, coef=model.coef[:, [j]], active=model.active[:, [j]], states=[model.states[j]],
+        inputs=model.inputs, disturbances=[*others, *model.disturbances], outputs=model.outputs,
+        output_terms=model.output_terms, output_coef=model.output_coef, output_active=model.output_active,
+        rescales=model.rescales,
+    )
+
+
+def decoupled_rmse(model: SindyModel, pieces: list[Piece]) -> np.ndarray:
+    """Per state, the free-run RMSE of its equation alone (other states measured), pooled over
+    ``pieces``; ``inf`` where it diverges on any piece.
+
+    This scores each state's equation on simulation error without the others' errors feeding
+    in, so a λ can be chosen per state.
+
+    Returns
+    -------
+    ndarray, shape (n_x,)
+    """
+    n_x = len(model.states)
+    out = np.zeros(n_x)
+    for j in range(n_x):
+        sub = decoupled(model, j)
+        m = sub.to_model(f"decoupled_{model.state_names[j]}")
+        others = [k for k in range(n_x) if k != j]
+        sse, n = 0.0, 0
+        for p in pieces:
+            res = simulate(m, p.t, p.x[:1, j], p.u, np.hstack([p.x[:, others], p.d]))
+            if not res.success:
+                sse = np.inf
+                break
+            sse += float(np.sum((res.x[:, 0] - p.x_raw[:, j]) ** 2))
+            n += p.n
+        out[j] = np.sqrt(sse / n) if np.isfinite(sse) and n else np.inf
+    return out

@@ -70,7 +70,9 @@ class Piece:
 
 
 def resolve_roles(ds: Dataset, overrides) -> Roles:
-    """The recipe's channel roles, each defaulting to the dataset's channels of that role.
+    """The recipe's channel roles, each defaulting to the dataset's channels of that role
+    (less those the recipe names for another role: ``states = ["y"]`` takes a measured output
+    ``y`` as the state).
 
     Raises
     ------
@@ -78,9 +80,12 @@ def resolve_roles(ds: Dataset, overrides) -> Roles:
         A named channel the dataset does not have, one named twice, or no state.
     """
     out = {}
-    for role, ds_role in (("states", "state"), ("inputs", "input"), ("disturbances", "disturbance"), ("outputs", "output")):
+    pairs = (("states", "state"), ("inputs", "input"), ("disturbances", "disturbance"), ("outputs", "output"))
+    explicit = {n for role, _ in pairs for n in (getattr(overrides, role) or [])}
+    for role, ds_role in pairs:
         given = getattr(overrides, role)
-        out[role] = list(given) if given is not None else ds.names_by_role(ds_role)
+        # a channel the recipe gives a role explicitly leaves its dataset role's default list
+        out[role] = list(given) if given is not None else [n for n in ds.names_by_role(ds_role) if n not in explicit]
     roles = Roles(**out)
     names = roles.all
     missing = [n for n in names if n not in ds.channel_names]

@@ -32,13 +32,17 @@ from tmscal.progress import of
 from tmscal.recipes import apply_overrides, runner
 
 
+REFINE_MAX_CASES = 60
+"""Training pieces the refinement draws its segments from (all when fewer)."""
+
+
 @dataclass
 class Option:
     """One model of the sweep for one group: a λ, sparse or refined, and its validation errors."""
 
     group: object
     threshold: float
-    stage: str  # "sparse" | "refined"
+    stage: str  # "sparse" | "per-state λ" | "refined"
     model: SindyModel
     runs: list
     n_diverged: int
@@ -49,6 +53,11 @@ class Option:
     @property
     def key(self):
         return (self.n_diverged, self.score if np.isfinite(self.score) else np.inf, self.n_active)
+
+    @property
+    def lam(self):
+        """The threshold, or one per state for the per-state-λ model."""
+        return self.model.meta.get("threshold", self.threshold)
 
 
 @dataclass
@@ -92,25 +101,22 @@ class SindyResult:
     state_scale: dict = field(default_factory=dict)
 
 
-def _refine_and_validate(job: tuple) -> list[Option]:
-    """Refine one sparse model and free-run the validation pieces with both versions."""
-    group, threshold, model, cases, validation, spec, seed = job
-    out = []
-    sparse_runs = E.free_run_batch((model, validation))
-    out.append(_option(group, threshold, "sparse", model, sparse_runs))
-    if spec.enabled and model.n_active and cases:
-        dt = float(cases[0].t[1] - cases[0].t[0])
-        try:
-            res = refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
-                         n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
-        except TmscalError as exc:
-            out[0].refine = {"status": "failed", "message": str(exc)}
-        else:
-            info = res.to_dict()
-            runs = E.free_run_batch((res.model, validation))
-            out.append(_option(group, threshold, "refined", res.model, runs, info))
-            out[0].refine = info
-    return out
+def _validate(job: tuple) -> tuple[list, np.ndarray]:
+    """Full free runs of the validation pieces, and each state's decoupled free-run RMSE."""
+    model, validation = job
+    return E.free_run_batch((model, validation)), E.decoupled_rmse(model, validation)
+
+
+def _refine_job(job: tuple) -> tuple[dict, SindyModel | None, list]:
+    """Refine one sparse model on training segments; its validation free runs."""
+    model, cases, validation, spec, seed = job
+    dt = float(cases[0].t[1] - cases[0].t[0])
+    try:
+        res = refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
+                     n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
+    except TmscalError as exc:
+        return {"status": "failed", "message": str(exc)}, None, []
+    return res.to_dict(), res.model, E.free_run_batch((res.model, validation))
 
 
 def _option(group, threshold, stage, model, runs, info=None) -> Option:
@@ -123,23 +129,48 @@ def _cases(pieces: list[Piece], limit: int, seed: int) -> list[Case]:
     return [Case(pieces[i].t, pieces[i].x, pieces[i].u, pieces[i].d, pieces[i].name) for i in idx]
 
 
-REFINE_MAX_CASES = 60
-"""Training pieces the refinement draws its segments from (all when fewer)."""
+def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> tuple[SindyModel, list[float]]:
+    """The model whose state ``j`` takes the equation of the λ with the least decoupled RMSE."""
+    best = np.argmin(rmse, axis=0)
+    coef = np.column_stack([models[b].coef[:, j] for j, b in enumerate(best)])
+    chosen = [float(thresholds[b]) for b in best]
+    base = models[0]
+    return base._replace(coef=coef, active=coef != 0, meta={**base.meta, "threshold": chosen, "lambda": "per state"}), chosen
 
 
 def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale):
     models, fits, out_thr = fit_models(setup, train, validation)
-    cases = _cases(train, REFINE_MAX_CASES, recipe.seed)
-    jobs = [(group, t, m, cases, validation, recipe.refine, recipe.seed) for t, m in zip(recipe.optimizer.thresholds, models)]
+    thresholds = recipe.optimizer.thresholds
     label = "λ sweep" if group is None else f"λ sweep [{group}]"
-    options = [o for batch in executor.map(_refine_and_validate, jobs, progress, label) for o in batch]
+    checked = executor.map(_validate, [(m, validation) for m in models], progress, label)
+    options = [_option(group, t, "sparse", m, runs) for t, m, (runs, _) in zip(thresholds, models, checked)]
+    rmse = np.array([d for _, d in checked])
+    if len(models) > 1:
+        mixed, chosen = _per_state(models, rmse, thresholds)
+        options.append(_option(group, float("nan"), "per-state λ", mixed, E.free_run_batch((mixed, validation))))
+        options[-1].refine = {"thresholds": chosen}
     for o in options:
         o.score = E.score(E.errors(validation, o.runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
+    spec = recipe.refine
+    base = min(options, key=lambda o: o.key)
+    if spec.enabled and base.n_active and base.n_active <= spec.max_terms and train:
+        cases = _cases(train, REFINE_MAX_CASES, recipe.seed)
+        (info, refined, runs), = executor.map(_refine_job, [(base.model, cases, validation, spec, recipe.seed)], progress,
+                                              f"refine{'' if group is None else f' [{group}]'}")
+        base.refine = {**(base.refine or {}), **info}
+        if refined is not None:
+            o = _option(group, base.threshold, "refined", refined, runs, info)
+            o.score = E.score(E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
+            options.append(o)
     return options, out_thr
 
 
-def _select(kind, groups, options_by_group, validation_by_group, setup, scale) -> Selection:
-    chosen = {g: min(options_by_group[g], key=lambda o: o.key) for g in groups}
+def _select(kind, groups, options_by_group, validation_by_group, setup, scale, prefer="validation") -> Selection:
+    def pick(opts):
+        refined = [o for o in opts if o.stage == "refined"]
+        return refined[0] if prefer == "refined" and refined else min(opts, key=lambda o: o.key)
+
+    chosen = {g: pick(options_by_group[g]) for g in groups}
     pieces = [p for g in groups for p in validation_by_group[g]]
     runs = [r for g in groups for r in chosen[g].runs]
     err = E.errors(pieces, runs, setup.roles.states, setup.roles.outputs, setup.units)
@@ -169,7 +200,7 @@ def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: E
         for g in groups:
             opts[g], out_thr[g] = _sweep_group(setup, g, tr[g], va[g], recipe, executor, progress, scale)
             sweep += opts[g]
-        candidates.append(_select(kind, groups, opts, va, setup, scale))
+        candidates.append(_select(kind, groups, opts, va, setup, scale, recipe.refine.prefer))
     best = min(candidates, key=lambda c: c.key)
     return best, candidates, sweep, out_thr
 
@@ -280,6 +311,7 @@ def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=Non
     if compare:
         t4 = time.perf_counter()
         result.comparison = [compare_variant(recipe, v, executor, progress, store_dir) for v in recipe.compare]
+        _deltas(result)
         stage_s["compare"] = time.perf_counter() - t4
     stage_s["total"] = time.perf_counter() - t0
     result.stage_s = stage_s
@@ -329,6 +361,15 @@ def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=
     return row
 
 
+def _deltas(result: SindyResult) -> None:
+    """Each comparison row's test errors minus this recipe's (positive: this recipe is better)."""
+    h = headline(result)
+    for row in result.comparison:
+        for k in ("mean_test_sim_rmse_temperature", "max_test_sim_rmse_temperature", "mean_test_sim_smape_flow"):
+            a, b = row.get(k), h.get(k)
+            row[f"delta_{k}"] = a - b if a is not None and b is not None and np.isfinite(a) and np.isfinite(b) else None
+
+
 def _literal(v) -> str:
     import json
 
@@ -372,7 +413,7 @@ def headline(res: SindyResult) -> dict:
     sel = res.selected
     return {
         "model_selected": sel.kind,
-        "lambda_selected": {str(g): o.threshold for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].threshold,
+        "lambda_selected": {str(g): o.lam for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].lam,
         "stage_selected": {str(g): o.stage for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].stage,
         "n_active_terms": int(sum(m.n_active for m in sel.models.values())),
         "validation_score": sel.score,

@@ -119,6 +119,12 @@ class RefineSpec(Section):
     n_segments: int = Field(default=150, ge=1)
     max_iter: int = Field(default=30, ge=1)
     ridge: float = Field(default=1e-4, ge=0)
+    max_terms: int = Field(default=200, ge=1, description="refine the selected sparse model only up to this many active terms")
+    prefer: Literal["validation", "refined"] = Field(
+        default="validation",
+        description="'validation': the refined model competes with the sparse ones on validation error; "
+                    "'refined': the refined model is taken whenever refinement succeeds (an output-error fit)",
+    )
 
 
 class ModelsSpec(Section):

@@ -92,7 +92,7 @@ def _selection(doc, res):
     rows = []
     for o in res.sweep:
         ref = o.refine or {}
-        rows.append([_g(o.group), o.threshold, o.stage, o.n_active, o.n_diverged, o.score,
+        rows.append([_g(o.group), str(o.lam), o.stage, o.n_active, o.n_diverged, o.score,
                      ref.get("status") if o.stage == "refined" else "", ref.get("cost_before") if o.stage == "refined" else None,
                      ref.get("cost_after") if o.stage == "refined" else None])
     s.tables.append(Table("Sweep (validation)", ["group", "threshold", "fit", "active terms", "diverged", "score",
@@ -114,7 +114,7 @@ def _selection(doc, res):
             panels.append(Panel(f"validation score [{_g(g)}]", ser))
     if panels:
         s.figures.append(LineFigure("Validation error against model size", "active terms", panels))
-    thr = sorted({o.threshold for o in res.sweep})
+    thr = sorted({o.threshold for o in res.sweep if np.isfinite(o.threshold)})
     s.tables.append(Table("Active terms per state and λ (sparse fits)", ["group", "threshold", *res.roles.states], [
         [_g(o.group), o.threshold, *[int(o.model.active[:, j].sum()) for j in range(len(res.roles.states))]]
         for o in res.sweep if o.stage == "sparse"], note=f"thresholds swept: {thr}"))
@@ -147,9 +147,9 @@ def _equations(doc, res):
         s.text.append(f"Model {_g(g)} ({m.n_active} active state terms):")
         s.code.append("\n".join(m.equations()))
     for o in res.sweep:
-        if o.stage == "refined" and o.refine and o.group in res.selected.options and res.selected.options[o.group].threshold == o.threshold:
+        if o.stage == "refined" and o.refine:
             ref = o.refine
-            s.tables.append(Table(f"Refinement at λ {o.threshold} [{_g(o.group)}]", ["state", "segment RMSE before", "after"],
+            s.tables.append(Table(f"Refinement of the λ {o.lam} model [{_g(o.group)}]", ["state", "segment RMSE before", "after"],
                                   [[n, b, a] for n, b, a in zip(res.roles.states, ref["rmse_before"], ref["rmse_after"])],
                                   note=f"status {ref['status']}, {ref['iterations']} iterations, {ref['n_segments']} segments of "
                                        f"{ref['segment_samples']} samples, {ref['wall_s']:.1f} s"))
