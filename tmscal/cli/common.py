@@ -6,6 +6,7 @@ import contextlib
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tmscal.errors import TmscalError
@@ -30,7 +31,7 @@ class RichBars(Progress):
             console=console,
             transient=False,
         ) as bars:
-            tid = bars.add_task(description, total=total)
+            tid = bars.add_task(escape(description), total=total)  # "[radiator]" is not rich markup
             yield lambda n=1: bars.advance(tid, n)
 
 

@@ -35,6 +35,10 @@ from tmscal.recipes import apply_overrides, runner
 REFINE_MAX_CASES = 60
 """Training pieces the refinement draws its segments from (all when fewer)."""
 
+STABILITY_TRAIN_CASES = 60
+"""Training pieces every candidate is also free-run on: a divergence there rejects it like one
+on validation (more conditions seen than validation alone holds)."""
+
 
 @dataclass
 class Option:
@@ -49,10 +53,12 @@ class Option:
     score: float
     n_active: int
     refine: dict | None = None
+    n_diverged_train: int = 0
 
     @property
     def key(self):
-        return (self.n_diverged, self.score if np.isfinite(self.score) else np.inf, self.n_active)
+        # stability first (validation and a sample of training pieces), then validation error, then size
+        return (self.n_diverged + self.n_diverged_train, self.score if np.isfinite(self.score) else np.inf, self.n_active)
 
     @property
     def lam(self):
@@ -101,32 +107,82 @@ class SindyResult:
     state_scale: dict = field(default_factory=dict)
 
 
-def _validate(job: tuple) -> tuple[list, np.ndarray]:
-    """Full free runs of the validation pieces, and each state's decoupled free-run RMSE."""
-    model, validation = job
-    return E.free_run_batch((model, validation)), E.decoupled_rmse(model, validation)
+def _validate(job: tuple) -> tuple[list, np.ndarray, int]:
+    """Full free runs of the validation pieces, each state's decoupled free-run RMSE, and the
+    number of divergences on the training pieces given."""
+    model, validation, train = job
+    return E.free_run_batch((model, validation)), E.decoupled_rmse(model, validation), _divergences(model, train)
 
 
-def _refine_job(job: tuple) -> tuple[dict, SindyModel | None, list]:
+def _divergences(model: SindyModel, pieces: list[Piece]) -> int:
+    return sum(not r.ok for r in E.free_run_batch((model, pieces)))
+
+
+def _refine_job(job: tuple) -> tuple[dict, SindyModel | None, list, int]:
     """Refine one sparse model on training segments; its validation free runs."""
-    model, cases, validation, spec, seed = job
+    model, cases, validation, train, spec, seed = job
     dt = float(cases[0].t[1] - cases[0].t[0])
     try:
         res = refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
                      n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
     except TmscalError as exc:
-        return {"status": "failed", "message": str(exc)}, None, []
-    return res.to_dict(), res.model, E.free_run_batch((res.model, validation))
+        return {"status": "failed", "message": str(exc)}, None, [], 0
+    return res.to_dict(), res.model, E.free_run_batch((res.model, validation)), _divergences(res.model, train)
 
 
-def _option(group, threshold, stage, model, runs, info=None) -> Option:
-    return Option(group, threshold, stage, model, runs, sum(not r.ok for r in runs), float("nan"), model.n_active, info)
+def _refine_state(job: tuple) -> tuple[int, dict, np.ndarray | None]:
+    """Refine state ``j``'s equation alone, the other states fed from measurements."""
+    model, j, pieces, spec, seed = job
+    sub = E.decoupled(model, j)
+    others = [k for k in range(len(model.states)) if k != j]
+    cases = [Case(p.t, p.x[:, [j]], p.u, np.hstack([p.x[:, others], p.d]), p.name) for p in pieces]
+    dt = float(cases[0].t[1] - cases[0].t[0])
+    try:
+        res = refine(sub, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
+                     n_segments=spec.n_segments, seed=seed + j, max_iter=spec.max_iter, ridge=spec.ridge)
+    except TmscalError as exc:
+        return j, {"status": "failed", "message": str(exc)}, None
+    return j, res.to_dict(), res.model.coef[:, 0]
+
+
+def refine_decoupled(model: SindyModel, pieces: list[Piece], spec, seed: int, executor, progress, label) -> tuple[SindyModel, dict]:
+    """Refine each state's equation on its own free-run error over training segments, with the
+    other states as measured (one small problem per state, in parallel), and assemble the model.
+
+    A state whose refinement fails keeps its sparse-fit coefficients.
+    """
+    jobs = [(model, j, pieces, spec, seed) for j in range(len(model.states)) if model.active[:, j].any()]
+    coef = model.coef.copy()
+    per_state = {}
+    for j, info, c in executor.map(_refine_state, jobs, progress, label):
+        per_state[model.state_names[j]] = info
+        if c is not None:
+            coef[:, j] = c
+    ok = [i for i in per_state.values() if i["status"] != "failed"]
+    info = {
+        "status": "refined" if ok else "failed", "mode": "decoupled", "states": per_state,
+        "iterations": sum(i.get("iterations", 0) for i in ok), "wall_s": sum(i.get("wall_s", 0.0) for i in ok),
+        "n_segments": spec.n_segments, "segment_samples": ok[0]["segment_samples"] if ok else None,
+        "rmse_before": [per_state.get(n, {}).get("rmse_before", [None])[0] for n in model.state_names],
+        "rmse_after": [per_state.get(n, {}).get("rmse_after", [None])[0] for n in model.state_names],
+    }
+    return model._replace(coef=coef), info
+
+
+def _option(group, threshold, stage, model, runs, info=None, n_train=0) -> Option:
+    return Option(group, threshold, stage, model, runs, sum(not r.ok for r in runs), float("nan"), model.n_active, info,
+                  n_train)
+
+
+def _sample(pieces: list, limit: int, seed: int) -> list:
+    """A seeded sample of at most ``limit`` pieces, in their order."""
+    rng = np.random.default_rng(seed)
+    idx = sorted(rng.choice(len(pieces), size=min(limit, len(pieces)), replace=False)) if pieces else []
+    return [pieces[i] for i in idx]
 
 
 def _cases(pieces: list[Piece], limit: int, seed: int) -> list[Case]:
-    rng = np.random.default_rng(seed)
-    idx = sorted(rng.choice(len(pieces), size=min(limit, len(pieces)), replace=False)) if pieces else []
-    return [Case(pieces[i].t, pieces[i].x, pieces[i].u, pieces[i].d, pieces[i].name) for i in idx]
+    return [Case(p.t, p.x, p.u, p.d, p.name) for p in _sample(pieces, limit, seed)]
 
 
 def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> tuple[SindyModel, list[float]]:
@@ -138,28 +194,42 @@ def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> tuple[
     return base._replace(coef=coef, active=coef != 0, meta={**base.meta, "threshold": chosen, "lambda": "per state"}), chosen
 
 
-def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale):
-    models, fits, out_thr = fit_models(setup, train, validation)
+def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale, base=None):
+    models, fits, out_thr = fit_models(setup, train, validation, base)
     thresholds = recipe.optimizer.thresholds
     label = "λ sweep" if group is None else f"λ sweep [{group}]"
-    checked = executor.map(_validate, [(m, validation) for m in models], progress, label)
-    options = [_option(group, t, "sparse", m, runs) for t, m, (runs, _) in zip(thresholds, models, checked)]
-    rmse = np.array([d for _, d in checked])
+    probe = _sample(train, STABILITY_TRAIN_CASES, recipe.seed)
+    checked = executor.map(_validate, [(m, validation, probe) for m in models], progress, label)
+    options = [_option(group, t, "sparse", m, runs, n_train=k) for t, m, (runs, _, k) in zip(thresholds, models, checked)]
+    rmse = np.array([d for _, d, _ in checked])
     if len(models) > 1:
         mixed, chosen = _per_state(models, rmse, thresholds)
-        options.append(_option(group, float("nan"), "per-state λ", mixed, E.free_run_batch((mixed, validation))))
+        options.append(_option(group, float("nan"), "per-state λ", mixed, E.free_run_batch((mixed, validation)),
+                               n_train=_divergences(mixed, probe)))
         options[-1].refine = {"thresholds": chosen}
     for o in options:
         o.score = E.score(E.errors(validation, o.runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
     spec = recipe.refine
     base = min(options, key=lambda o: o.key)
-    if spec.enabled and base.n_active and base.n_active <= spec.max_terms and train:
+    if spec.enabled and spec.mode == "coupled" and base.n_active > spec.max_terms:
+        base.refine = {**(base.refine or {}), "status": "skipped",
+                       "message": f"{base.n_active} active terms > refine.max_terms = {spec.max_terms}"}
+    elif spec.enabled and base.n_active and train and spec.mode == "decoupled":
+        refined, info = refine_decoupled(base.model, _sample(train, REFINE_MAX_CASES, recipe.seed), spec, recipe.seed,
+                                         executor, progress, f"refine per state{'' if group is None else f' [{group}]'}")
+        base.refine = {**(base.refine or {}), "status": info["status"]}
+        if info["status"] == "refined":
+            runs = E.free_run_batch((refined, validation))
+            o = _option(group, base.threshold, "refined", refined, runs, info, n_train=_divergences(refined, probe))
+            o.score = E.score(E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
+            options.append(o)
+    elif spec.enabled and base.n_active and train:
         cases = _cases(train, REFINE_MAX_CASES, recipe.seed)
-        (info, refined, runs), = executor.map(_refine_job, [(base.model, cases, validation, spec, recipe.seed)], progress,
-                                              f"refine{'' if group is None else f' [{group}]'}")
+        (info, refined, runs, k), = executor.map(_refine_job, [(base.model, cases, validation, probe, spec, recipe.seed)],
+                                                 progress, f"refine{'' if group is None else f' [{group}]'}")
         base.refine = {**(base.refine or {}), **info}
         if refined is not None:
-            o = _option(group, base.threshold, "refined", refined, runs, info)
+            o = _option(group, base.threshold, "refined", refined, runs, info, n_train=k)
             o.score = E.score(E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
             options.append(o)
     return options, out_thr
@@ -179,7 +249,7 @@ def _select(kind, groups, options_by_group, validation_by_group, setup, scale, p
 
 def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: Executor, progress, scale):
     """Sweep, refine, validate and select over the recipe's candidate kinds."""
-    sweep, candidates, out_thr = [], [], {}
+    sweep, candidates, out_thr, per_group = [], [], {}, {}
     train, val = pieces["train"], pieces["validation"]
     for kind in recipe.models.candidates:
         if kind == "global":
@@ -196,13 +266,39 @@ def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: E
             lonely = [g for g in groups if not va[g]]
             if lonely:
                 raise ConfigError(f"per_configuration: no validation case for {attr} = {lonely[0]!r}")
+        base = None
+        if kind == "per_configuration" and recipe.models.borrow and "global" in per_group:
+            base = candidates[0].models[None].coef
         opts = {}
         for g in groups:
-            opts[g], out_thr[g] = _sweep_group(setup, g, tr[g], va[g], recipe, executor, progress, scale)
+            opts[g], out_thr[g] = _sweep_group(setup, g, tr[g], va[g], recipe, executor, progress, scale, base)
             sweep += opts[g]
         candidates.append(_select(kind, groups, opts, va, setup, scale, recipe.refine.prefer))
+        per_group[kind] = (groups, opts, va)
+    if len(per_group) == 2:
+        candidates.append(_switched(per_group, val, setup, scale, recipe.refine.prefer))
     best = min(candidates, key=lambda c: c.key)
     return best, candidates, sweep, out_thr
+
+
+def _switched(per_group: dict, val: list[Piece], setup, scale, prefer) -> Selection:
+    """Per configuration, the better on that configuration's validation pieces of its own model
+    and the global models (a configuration with little data may be better served by the model
+    fitted on all of them)."""
+    groups, opts, va = per_group["per_configuration"]
+    global_opts = per_group["global"][1][None]
+    options = {}
+    for g in groups:
+        idx = [i for i, p in enumerate(val) if any(p is q for q in va[g])]
+        as_group = []
+        for o in global_opts:
+            runs = [o.runs[i] for i in idx]
+            c = Option(g, o.threshold, f"global {o.stage}", o.model, runs, sum(not r.ok for r in runs), float("nan"),
+                       o.n_active, o.refine, o.n_diverged_train)
+            c.score = E.score(E.errors(va[g], runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
+            as_group.append(c)
+        options[g] = opts[g] + as_group
+    return _select("switched", groups, options, va, setup, scale, prefer)
 
 
 def _evaluate(models, attribute, pieces, setup, executor, progress, label) -> E.SetErrors:
@@ -407,6 +503,17 @@ def set_summary(err: E.SetErrors, units: dict) -> dict:
             "n_diverged": err.n_diverged, "n_cases": len(err.names), "worst_case_temperature": worst}
 
 
+def _worst(summaries: list[dict]) -> dict:
+    """The worst of several datasets' figures: divergences summed, errors their maximum (so a
+    recipe's acceptance holds whatever ``[evaluate] datasets`` is set to)."""
+    def worst(key):
+        vals = [s[key] for s in summaries if s[key] is not None and np.isfinite(s[key])]
+        return max(vals) if vals else None
+
+    return {"n_diverged": sum(s["n_diverged"] for s in summaries), "n_cases": sum(s["n_cases"] for s in summaries),
+            **{k: worst(k) for k in ("mean_sim_rmse_temperature", "max_sim_rmse_temperature", "mean_sim_smape_flow")}}
+
+
 def headline(res: SindyResult) -> dict:
     """The selection and the headline errors (also one row of the model comparison)."""
     test, val = set_summary(res.sets["test"], res.units), set_summary(res.sets["validation"], res.units)
@@ -441,6 +548,8 @@ def metrics(res: SindyResult) -> dict:
         out["states"][c] = entry
     out["sets"] = {s: set_summary(err, res.units) for s, err in res.sets.items()}
     out["extrapolation"] = {n: set_summary(err, res.units) for n, err in res.extrapolation.items()}
+    if res.extrapolation:
+        out["extrapolation_all"] = _worst(list(out["extrapolation"].values()))
     out["relations"] = [r.text() for r in res.relations]
     out["comparison"] = {row["name"]: {k: v for k, v in row.items() if k not in ("name", "set")} for row in res.comparison}
     out["wall_s"] = res.stage_s

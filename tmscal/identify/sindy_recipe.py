@@ -119,7 +119,12 @@ class RefineSpec(Section):
     n_segments: int = Field(default=150, ge=1)
     max_iter: int = Field(default=30, ge=1)
     ridge: float = Field(default=1e-4, ge=0)
-    max_terms: int = Field(default=200, ge=1, description="refine the selected sparse model only up to this many active terms")
+    mode: Literal["coupled", "decoupled"] = Field(
+        default="coupled",
+        description="'coupled': all states' coefficients on the whole model's segment free runs; 'decoupled': each "
+                    "state's equation on its own free run with the other states measured (one small problem per state)",
+    )
+    max_terms: int = Field(default=200, ge=1, description="coupled mode: refine the selected sparse model only up to this many active terms")
     prefer: Literal["validation", "refined"] = Field(
         default="validation",
         description="'validation': the refined model competes with the sparse ones on validation error; "
@@ -130,6 +135,11 @@ class RefineSpec(Section):
 class ModelsSpec(Section):
     candidates: list[Literal["global", "per_configuration"]] = Field(default_factory=lambda: ["global"])
     attribute: str = "configuration"
+    borrow: bool = Field(
+        default=True,
+        description="fit each configuration's state equations as sparse corrections of the selected global model "
+                    "(a configuration with few cases borrows strength from all); needs 'global' listed first",
+    )
 
 
 class StructureSpec(Section):

@@ -85,18 +85,21 @@ def _sets(doc, res):
 def _selection(doc, res):
     s = doc.section(
         "λ sweep and selection",
-        "Each λ's sparse model and its simulation-error refinement are free-run on every validation piece. A model that "
-        "diverges on any validation piece is rejected; among the rest the least validation score (mean over states of "
+        "Each λ's sparse model, the per-state-λ model and the refinement of the best are free-run on every validation piece "
+        "and on a sample of training pieces. A model that diverges on any of them is rejected; among the rest the least validation score (mean over states of "
         "pooled RMSE over the state's training spread) wins, fewer terms on a tie.",
     )
     rows = []
     for o in res.sweep:
         ref = o.refine or {}
-        rows.append([_g(o.group), str(o.lam), o.stage, o.n_active, o.n_diverged, o.score,
+        rows.append([_g(o.group), str(o.lam), o.stage, o.n_active, o.n_diverged, o.n_diverged_train, o.score,
                      ref.get("status") if o.stage == "refined" else "", ref.get("cost_before") if o.stage == "refined" else None,
                      ref.get("cost_after") if o.stage == "refined" else None])
-    s.tables.append(Table("Sweep (validation)", ["group", "threshold", "fit", "active terms", "diverged", "score",
+    s.tables.append(Table("Sweep (validation)", ["group", "threshold", "fit", "active terms", "diverged (validation)", "diverged (training sample)", "score",
                                                   "refine status", "segment cost before", "after"], rows))
+    for o in res.sweep:
+        if o.refine and o.refine.get("status") in ("skipped", "failed"):
+            s.text.append(f"Refinement of the selected sparse model [{_g(o.group)}] {o.refine['status']}: {o.refine.get('message', '')}")
     for c in res.candidates:
         s.text.append(f"Candidate {c.kind}: {c.validation.n_diverged} validation divergences, score {c.score:.4g}, "
                       f"{sum(m.n_active for m in c.models.values())} terms.")
@@ -124,7 +127,7 @@ def _trajectories(doc, res):
     s = doc.section("Best and worst test trajectories", "Free run (dashed) against the raw measurement, for the test pieces with the lowest and highest mean state RMSE.")
     err = res.sets["test"]
     k = len(res.roles.states)
-    mean = np.nanmean(err.case_rmse[:, :k], axis=1) if len(err.names) else np.array([])
+    mean = err.case_rmse[:, :k].mean(axis=1) if len(err.names) else np.array([])  # NaN where diverged
     ok = np.where(np.isfinite(mean))[0]
     if not len(ok):
         s.text.append("Every test piece diverged.")

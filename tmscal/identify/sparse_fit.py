@@ -98,22 +98,21 @@ def _theta(lib: T.Library, cols: dict) -> np.ndarray:
     return lib.evaluate(Z)
 
 
-def _sweep(gram: Gram, thresholds, setup: FitSetup) -> list[SparseFit]:
+def _sweep(gram: Gram, thresholds, setup: FitSetup, base: np.ndarray | None = None) -> list[SparseFit]:
+    """One sparse fit per threshold; with ``base`` (shape (n_features, n_targets)) the fit is a
+    sparse correction of those coefficients, thresholded on the same scale as a full fit."""
     # a term that is zero on every sample (a valve a configuration never opens) cannot be
-    # normalised or fitted: it is left out, its coefficient stays zero
+    # normalised or fitted: it is left out, its coefficient stays zero (or the base's)
     live = np.diag(gram.G) > 0
     if not live.all():
         sub = Gram(gram.G[np.ix_(live, live)], gram.b[live], gram.yy, gram.n_samples)
-        fits = _sweep(sub, thresholds, setup)
+        fits = _sweep(sub, thresholds, setup, None if base is None else base[live])
         for f in fits:
-            coef = np.zeros((f.coef.shape[0], live.size))
+            coef = np.zeros((f.coef.shape[0], live.size)) if base is None else base.T.copy()
             coef[:, live] = f.coef
-            support = np.zeros(coef.shape, dtype=bool)
-            support[:, live] = f.support
-            f.coef, f.support = coef, support
+            f.coef, f.support = coef, coef != 0
         return fits
-    b = gram.b.copy()
-    scale = np.ones(b.shape[1])
+    scale = np.ones(gram.b.shape[1])
     if setup.normalize_targets:
         # the rms of what the library can explain (its least-squares fit), not of the noisy
         # target: a slow state's derivative is mostly noise, and would lose every term
@@ -122,7 +121,8 @@ def _sweep(gram: Gram, thresholds, setup: FitSetup) -> list[SparseFit]:
         xi = np.linalg.lstsq(Gn, gram.b / norms[:, None], rcond=None)[0]
         scale = np.sqrt(np.maximum(np.einsum("pi,pq,qi->i", xi, Gn, xi), 0) / gram.n_samples)
         scale = np.where(scale > 0, scale, 1.0)
-        b = b / scale
+    b = gram.b if base is None else gram.b - gram.G @ base
+    b = b / scale
     opt = setup.optimizer
     root_n = np.sqrt(gram.n_samples)
     if opt.method == "stlsq":
@@ -132,6 +132,9 @@ def _sweep(gram: Gram, thresholds, setup: FitSetup) -> list[SparseFit]:
         fits = [lasso_gram(gram.G, b, gram.n_samples, c, normalize_columns=setup.normalize_columns, unbias=True) for c in thresholds]
     for f in fits:
         f.coef = f.coef * scale[:, None]
+        if base is not None:
+            f.coef = f.coef + base.T
+            f.support = f.coef != 0
     return fits
 
 
@@ -186,8 +189,9 @@ def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) ->
     return coef, coef != 0, chosen
 
 
-def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray) -> list[SparseFit]:
-    """State equations, one :class:`SparseFit` per threshold (``coef`` shape (n_x, n_terms))."""
+def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray, base: np.ndarray | None = None) -> list[SparseFit]:
+    """State equations, one :class:`SparseFit` per threshold (``coef`` shape (n_x, n_terms)); with
+    ``base`` (shape (n_terms, n_x)) as sparse corrections of those coefficients."""
     roles, lib = setup.roles, setup.library
     probe = _model(setup, np.zeros((len(lib), len(roles.states))), out_coef, {})
 
@@ -198,7 +202,7 @@ def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray) -> lis
 
     resc = {r.channel: r for r in setup.rescales}
     factor = np.array([resc[n].factor if n in resc else 1.0 for n in roles.states])
-    return _sweep(_gram(train, theta_of, lambda p: p.x_dot * factor), setup.optimizer.thresholds, setup)
+    return _sweep(_gram(train, theta_of, lambda p: p.x_dot * factor), setup.optimizer.thresholds, setup, base)
 
 
 def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
@@ -211,8 +215,10 @@ def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
     )
 
 
-def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> tuple[list[SindyModel], list[SparseFit], list[float]]:
-    """One model per threshold of the sweep, with the outputs fitted once.
+def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece], base: np.ndarray | None = None
+               ) -> tuple[list[SindyModel], list[SparseFit], list[float]]:
+    """One model per threshold of the sweep, with the outputs fitted once; the state equations as
+    sparse corrections of ``base`` (shape (n_terms, n_x)) when given.
 
     Returns
     -------
@@ -222,7 +228,7 @@ def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> 
     output_thresholds : list of float
     """
     out_coef, _, chosen = fit_outputs(setup, train, validation)
-    fits = fit_states(setup, train, out_coef)
+    fits = fit_states(setup, train, out_coef, base)
     models = [
         _model(setup, f.coef.T, out_coef, {"threshold": t, "lambda": f.threshold, "optimizer": f.to_dict()})
         for t, f in zip(setup.optimizer.thresholds, fits)

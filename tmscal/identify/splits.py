@@ -2,8 +2,8 @@
 
 By case: cases are grouped by the values of the ``stratify`` attributes (for the BEV data,
 configuration × climate); each group's cases are shuffled with the seed and dealt out by the
-fractions, the remainder of each group going to train, validation, test in turn. No case is in
-two sets. A group with fewer than three cases still contributes to train first.
+fractions (rounded down); the cases left over go, one by one, to the set furthest below its
+share. No case is in two sets.
 
 By time: a single recording (or each case of a few) is cut at the fractions of its duration:
 the leading part to fit, then validation, then test, each a contiguous piece.
@@ -53,16 +53,19 @@ def split_cases(
         groups[tuple(str(a.get(k, "")) for k in stratify)].append(i)
     rng = np.random.default_rng(seed)
     out: dict[str, list[int]] = {s: [] for s in SETS}
-    turn = 0
+    leftovers = []
     for key in sorted(groups):
         idx = list(rng.permutation(groups[key]))
         counts = [int(np.floor(f * len(idx))) for f in fractions]
         for s, c in zip(SETS, counts):
             out[s] += [int(i) for i in idx[:c]]
             idx = idx[c:]
-        for i in idx:  # remainders dealt round-robin across groups, so small groups still fill every set
-            out[SETS[turn % 3]].append(int(i))
-            turn += 1
+        leftovers += [int(i) for i in idx]
+    # each remaining case goes to the set furthest below its share of the cases dealt so far
+    for i in leftovers:
+        dealt = sum(len(v) for v in out.values()) + 1
+        deficit = [f * dealt - len(out[s]) for s, f in zip(SETS, fractions)]
+        out[SETS[int(np.argmax(deficit))]].append(i)
     for s in SETS:
         if not out[s]:
             raise ConfigError(f"split by case: no case left for {s} ({n} cases, fractions {list(fractions)})")
