@@ -47,7 +47,7 @@ from tmscal.models.artifacts import (
     save_artifact,
     save_model,
 )
-from tmscal.models.protocol import Model, Signal
+from tmscal.models.protocol import SignalNames, Model, Signal
 from tmscal.signals.scaling import ChannelRescale
 
 TEMPERATURE_BOUNDS_DEGC = (-60.0, 200.0)
@@ -115,7 +115,7 @@ def _matrix(a, shape, what: str, dtype=float) -> np.ndarray:
     return a
 
 
-class SindyModel:
+class SindyModel(SignalNames):
     """A SINDy-with-control model (see the module docstring for the equations and units).
 
     Parameters
@@ -199,21 +199,6 @@ class SindyModel:
             seen.add(r.channel)
 
     # sizes and names --------------------------------------------------------------
-    @property
-    def state_names(self) -> list[str]:
-        return [s.name for s in self.states]
-
-    @property
-    def input_names(self) -> list[str]:
-        return [s.name for s in self.inputs]
-
-    @property
-    def disturbance_names(self) -> list[str]:
-        return [s.name for s in self.disturbances]
-
-    @property
-    def output_names(self) -> list[str]:
-        return [s.name for s in self.outputs]
 
     @property
     def n_active(self) -> int:

@@ -34,6 +34,11 @@ def _g(g) -> str:
     return "global" if g is None else str(g)
 
 
+def _lam(lam) -> str:
+    """A threshold, or the per-state list, compactly."""
+    return "/".join(f"{v:g}" for v in lam) if isinstance(lam, (list, tuple)) else f"{lam:g}"
+
+
 def _summary(doc, res, h):
     roles = res.roles
     n = {s: len(p) for s, p in res.pieces.items()}
@@ -92,7 +97,7 @@ def _selection(doc, res):
     rows = []
     for o in res.sweep:
         ref = o.refine or {}
-        rows.append([_g(o.group), str(o.lam), o.stage, o.n_active, o.n_diverged, o.n_diverged_train, o.score,
+        rows.append([_g(o.group), _lam(o.lam), o.stage, o.n_active, o.n_diverged, o.n_diverged_train, o.score,
                      ref.get("status") if o.stage == "refined" else "", ref.get("cost_before") if o.stage == "refined" else None,
                      ref.get("cost_after") if o.stage == "refined" else None])
     s.tables.append(Table("Sweep (validation)", ["group", "threshold", "fit", "active terms", "diverged (validation)", "diverged (training sample)", "score",
@@ -108,7 +113,7 @@ def _selection(doc, res):
     for g in groups:
         opts = [o for o in res.sweep if o.group == g]
         ser = []
-        for stage in ("sparse", "refined"):
+        for stage in ("sparse", "per-state λ", "refined"):
             pts = [o for o in opts if o.stage == stage and np.isfinite(o.score)]
             if pts:
                 ser.append(Series(f"{stage} ({_g(g)})", np.array([o.n_active for o in pts], float),
@@ -152,7 +157,7 @@ def _equations(doc, res):
     for o in res.sweep:
         if o.stage == "refined" and o.refine:
             ref = o.refine
-            s.tables.append(Table(f"Refinement of the λ {o.lam} model [{_g(o.group)}]", ["state", "segment RMSE before", "after"],
+            s.tables.append(Table(f"Refinement of the λ {_lam(o.lam)} model [{_g(o.group)}]", ["state", "segment RMSE before", "after"],
                                   [[n, b, a] for n, b, a in zip(res.roles.states, ref["rmse_before"], ref["rmse_after"])],
                                   note=f"status {ref['status']}, {ref['iterations']} iterations, {ref['n_segments']} segments of "
                                        f"{ref['segment_samples']} samples, {ref['wall_s']:.1f} s"))

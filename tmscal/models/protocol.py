@@ -39,8 +39,28 @@ def signals(names, units=None, lower=None, upper=None) -> tuple[Signal, ...]:
     return tuple(Signal(a, b, float(c), float(d)) for a, b, c, d in zip(names, units, lower, upper))
 
 
+class SignalNames:
+    """Name lists of a model's signal groups (``states``, ``inputs``, ``disturbances``, ``outputs``)."""
+
+    @property
+    def state_names(self) -> list[str]:
+        return [s.name for s in self.states]
+
+    @property
+    def input_names(self) -> list[str]:
+        return [s.name for s in self.inputs]
+
+    @property
+    def disturbance_names(self) -> list[str]:
+        return [s.name for s in self.disturbances]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [s.name for s in self.outputs]
+
+
 @dataclass
-class Model:
+class Model(SignalNames):
     """A continuous-time model ``dx/dt = f(x, u, d; p)``, ``y = h(x, u, d; p)``.
 
     Attributes
@@ -107,21 +127,6 @@ class Model:
     def ny(self) -> int:
         return len(self.outputs)
 
-    @property
-    def state_names(self) -> list[str]:
-        return [s.name for s in self.states]
-
-    @property
-    def input_names(self) -> list[str]:
-        return [s.name for s in self.inputs]
-
-    @property
-    def disturbance_names(self) -> list[str]:
-        return [s.name for s in self.disturbances]
-
-    @property
-    def output_names(self) -> list[str]:
-        return [s.name for s in self.outputs]
 
     def bounds(self, which: str = "states") -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds of ``states``, ``inputs``, ``disturbances`` or ``outputs``."""
