@@ -31,8 +31,12 @@ def _latest(out: Path, name: str) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
+PARALLEL_COMMANDS = ("identify",)
+"""Recipe commands that take ``--jobs``."""
+
+
 @app.command()
-def quickstart(out: Path = O.Out, quiet: bool = O.Quiet) -> int:
+def quickstart(out: Path = O.Out, quiet: bool = O.Quiet, jobs: int = O.Jobs) -> int:
     """Run every shipped recipe on the shipped datasets; write <out>/quickstart/index.html."""
     from tmscal.cli.main import run as run_cli
     from tmscal.data.ingest import sources_match
@@ -50,6 +54,8 @@ def quickstart(out: Path = O.Out, quiet: bool = O.Quiet) -> int:
         steps.append({"name": f"ingest-{name}", "command": "ingest", "argv": argv})
     for recipe in sorted(shipped_recipes().glob("*.toml")):
         argv = [command_of(recipe), str(recipe), "--out", str(out)]
+        if argv[0] in PARALLEL_COMMANDS:
+            argv += ["--jobs", str(jobs)]
         steps.append({"name": recipe.stem, "command": argv[0], "argv": argv})
 
     rows = []

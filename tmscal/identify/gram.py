@@ -40,7 +40,6 @@ data, a drop-in for ``STLSQ(normalize_columns=True)`` in ``pysindy.SINDy``.
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass, field
 from typing import Iterable, Iterator, Sequence
 
@@ -53,8 +52,8 @@ from tmscal.errors import ConfigError, DataError
 from tmscal.progress import Progress, of
 from tmscal.results import SolveResult
 
-CHUNK_ROWS = 32768
-"""Rows of Θ built at a time: 32768 × 325 terms is 85 MB."""
+CHUNK_ROWS = 4096
+"""Rows of Θ built at a time: 4096 × 325 terms is 11 MB, which stays in cache between building and multiplying."""
 
 LIBRARY_FIT_ROWS = 1000
 """pysindy libraries learn only their shapes in ``fit``: a small sample fits them."""
@@ -201,10 +200,13 @@ def accumulate_gram(chunks: Iterable[tuple[np.ndarray, np.ndarray]]) -> Gram:
                 f"chunk at sample {offset - len(theta)}: {theta.shape[1]} terms and {x_dot.shape[1]} targets, "
                 f"the first chunk had {gram.G.shape[0]} and {gram.b.shape[1]}"
             )
-        thetaT = theta.T
-        gram.G += thetaT @ theta
-        gram.b += thetaT @ x_dot
-        gram.yy += np.einsum("ij,ij->j", x_dot, x_dot)
+        # one symmetric product of [Θ, Ẋ] gives ΘᵀΘ, ΘᵀẊ and ẊᵀẊ together
+        A = np.concatenate((theta, x_dot), axis=1)
+        M = A.T @ A
+        p = theta.shape[1]
+        gram.G += M[:p, :p]
+        gram.b += M[:p, p:]
+        gram.yy += np.diag(M)[p:]
         gram.n_samples += len(theta)
     if gram is None or gram.n_samples == 0:
         raise DataError("no finite samples to regress on")
@@ -466,9 +468,9 @@ def _solve_spd(A: np.ndarray, B: np.ndarray, alpha: float = 0.0) -> np.ndarray:
     """
     A = A + alpha * np.eye(len(A)) if alpha else A
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", linalg.LinAlgWarning)
-            return linalg.solve(A, B, assume_a="pos")
+        # cho_factor/cho_solve, not solve(assume_a="pos"): the same factorisation, without
+        # solve's condition estimate, which is slow on small systems with threaded BLAS
+        return linalg.cho_solve(linalg.cho_factor(A, check_finite=False), B, check_finite=False)
     except linalg.LinAlgError:
         w, V = linalg.eigh(A)
         keep = w > len(A) * np.finfo(float).eps * max(w.max(), 0.0)
@@ -691,6 +693,8 @@ class GramSTLSQ(BaseOptimizer):
 
 def _finite_rows(theta: np.ndarray, x_dot: np.ndarray, offset: int) -> np.ndarray | None:
     """Rows to keep (None: all); DataError on an infinite value."""
+    if np.isfinite(theta.sum()) and np.isfinite(x_dot.sum()):  # one reduction instead of a mask
+        return None
     ok_t, ok_y = np.isfinite(theta), np.isfinite(x_dot)
     if ok_t.all() and ok_y.all():
         return None
