@@ -108,11 +108,10 @@ class SindyResult:
 
 
 def _validate(job: tuple) -> tuple[list, np.ndarray, int]:
-    """Full free runs of the validation pieces, each state's decoupled free-run RMSE (over the
-    validation pieces and the training sample: a per-state choice made on more conditions than
-    validation alone holds), and the number of divergences on the training sample."""
+    """Full free runs of the validation pieces, each state's decoupled free-run RMSE, and the
+    number of divergences on the training pieces given."""
     model, validation, train = job
-    return E.free_run_batch((model, validation)), E.decoupled_rmse(model, validation + train), _divergences(model, train)
+    return E.free_run_batch((model, validation)), E.decoupled_rmse(model, validation), _divergences(model, train)
 
 
 def _divergences(model: SindyModel, pieces: list[Piece]) -> int:
