@@ -47,6 +47,20 @@ def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Pat
     return final
 
 
+@contextlib.contextmanager
+def recording(run: Run, quiet: bool = False):
+    """Within it, a :class:`~tmscal.errors.TmscalError` still writes ``run`` (status ``error``)
+    before it propagates to the CLI's error mapping; any other exception abandons the run."""
+    try:
+        yield run
+    except TmscalError as exc:
+        finish(run, "error", str(exc), quiet)
+        raise
+    except BaseException:
+        run.abandon()
+        raise
+
+
 def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="reports", quiet=False, jobs=1,
                scheduler=None, store=None) -> int:
     """Load a recipe for ``command``, run its kind's runner in a run directory, check acceptance.
@@ -54,8 +68,7 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     The runner (:func:`tmscal.recipes.runner`) returns ``(metrics, document, dataset_info)``
     where ``dataset_info`` is ``{name, sha256}`` or None. Returns the exit code: 0 ok,
     1 acceptance failed.
-    A :class:`~tmscal.errors.TmscalError` raised by the job still writes the run (status
-    ``error``) before it propagates to the CLI's error mapping.
+    A :class:`~tmscal.errors.TmscalError` raised by the job still writes the run (:func:`recording`).
     """
     from tmscal.parallel import Executor
     from tmscal.recipes import RunContext, check_acceptance, load_recipe, runner_of
@@ -64,18 +77,11 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
-    try:
-        with Executor(jobs, scheduler) as executor:
-            ctx = RunContext(progress(quiet), executor, run.artifacts, store)
-            metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
+    with recording(run, quiet), Executor(jobs, scheduler) as executor:
+        ctx = RunContext(progress(quiet), executor, run.artifacts, store)
+        metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
         run.metrics, run.document, run.dataset = metrics, document, dataset_info
         verdicts = check_acceptance(recipe, metrics)
-    except TmscalError as exc:
-        finish(run, "error", str(exc), quiet)
-        raise
-    except BaseException:
-        run.abandon()
-        raise
     run.extra["acceptance"] = verdicts
     failed = [v for v in verdicts if not v["passed"]]
     status = "acceptance_failed" if failed else "ok"

@@ -8,10 +8,10 @@ from pathlib import Path
 import typer
 
 from tmscal.cli import options as O
-from tmscal.cli.common import console, finish, progress
+from tmscal.cli.common import console, finish, progress, recording
 from tmscal.cli.main import datasets_app
 from tmscal.data import store
-from tmscal.errors import ConfigError, TmscalError
+from tmscal.errors import ConfigError
 from tmscal.runs import start_run
 
 PLANTS = ("bev",)
@@ -59,16 +59,10 @@ def make(
     store.check_free(name, store_dir, force=force)
     run = start_run("datasets make", name=f"datasets-make-{name}", out_root=out, seed=seed)
     run.t0 = t0
-    try:
+    with recording(run, quiet):
         ds = make_bev(cases=cases, seed=seed, perturb=perturb, ambients=amb, jobs=jobs, progress=progress(quiet),
                       name=name, noise=noise, jitter=jitter, scheduler=scheduler)
         path = store.save(ds, store_dir, force=force)
-    except TmscalError as exc:
-        finish(run, "error", str(exc), quiet)
-        raise
-    except BaseException:
-        run.abandon()
-        raise
     run.dataset = {"name": name, "sha256": ds.content_sha256()}
     run.metrics = {**make_report.metrics(ds), "parquet_bytes": (path / "data.parquet").stat().st_size}
     run.extra = {"command_line": ds.provenance["command_line"], "store_path": str(path)}
