@@ -109,20 +109,26 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def set_dotted(data: dict, key: str, value: Any, what: str = "") -> dict:
+    """Set ``data[a][b][c] = value`` for ``key = "a.b.c"``, creating tables on the way."""
+    parts = key.strip().split(".")
+    node = data
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{what or repr(key)}: {part!r} is a value, not a table")
+        node = nxt
+    node[parts[-1]] = value
+    return data
+
+
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
     """Apply ``key.path=value`` overrides to a recipe's parsed TOML, in order."""
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise ConfigError(f"--set {item!r}: expected key.path=value")
-        parts = key.strip().split(".")
-        node = data
-        for part in parts[:-1]:
-            nxt = node.setdefault(part, {})
-            if not isinstance(nxt, dict):
-                raise ConfigError(f"--set {item!r}: {part!r} is a value, not a table")
-            node = nxt
-        node[parts[-1]] = parse_value(value.strip())
+        set_dotted(data, key, parse_value(value.strip()), f"--set {item!r}")
     return data
 
 

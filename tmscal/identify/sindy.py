@@ -29,7 +29,7 @@ from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.identify.sparse_fit import FitSetup, build_library, canonical_units, fit_models, is_flow, is_temperature, rescales_for
 from tmscal.parallel import Executor
 from tmscal.progress import of
-from tmscal.recipes import apply_overrides, runner
+from tmscal.recipes import runner, set_dotted
 
 
 REFINE_MAX_CASES = 60
@@ -445,7 +445,8 @@ def _whole_cases(ds, roles) -> list[Piece]:
 def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=None) -> dict:
     """Fit a ``[[compare]]`` variant of ``recipe`` on the same split; its validation and test errors."""
     data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance"})
-    data = apply_overrides(data, [f"{k}={_literal(v)}" for k, v in variant.set.items()])
+    for key, value in variant.set.items():
+        set_dotted(data, key, value, f"[[compare]] {variant.name}: {key}")
     try:
         vr = SindyRecipe.model_validate({**data, "compare": [], "evaluate": {"datasets": []}})
     except Exception as exc:
@@ -464,20 +465,6 @@ def _deltas(result: SindyResult) -> None:
         for k in ("mean_test_sim_rmse_temperature", "max_test_sim_rmse_temperature", "mean_test_sim_smape_flow"):
             a, b = row.get(k), h.get(k)
             row[f"delta_{k}"] = a - b if a is not None and b is not None and np.isfinite(a) and np.isfinite(b) else None
-
-
-def _literal(v) -> str:
-    import json
-
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_literal(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_literal(x)}" for k, x in v.items()) + "}"
-    return repr(v)
 
 
 def _pooled(err: E.SetErrors, channels: list[str], what: str) -> tuple[float, float]:
