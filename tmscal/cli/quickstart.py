@@ -11,7 +11,6 @@ import json
 import time
 from pathlib import Path
 
-import typer
 from rich.table import Table
 
 from tmscal.cli import options as O

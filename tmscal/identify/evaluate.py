@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tmscal import metrics as M
+from tmscal.data.units import UNITS
 from tmscal.identify.pieces import Piece
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.models.simulate import simulate
@@ -46,18 +47,22 @@ def model_for(models: dict, attribute: str | None, piece: Piece) -> SindyModel:
 
 
 def free_run_batch(job: tuple) -> list[FreeRun]:
-    """Free runs of ``job = (model, pieces)`` (module-level, for the executor; the model's CasADi
-    form is built once per batch)."""
-    model, pieces = job
+    """Free runs of ``job = (model, pieces)`` or ``(model, pieces, with_derivatives)`` (module-level,
+    for the executor; the model's CasADi form is built once per batch)."""
+    model, pieces, *rest = job
     m = model.to_model("free_run")
-    return [free_run(model, p, m) for p in pieces]
+    return [free_run(model, p, m, with_derivatives=bool(rest and rest[0])) for p in pieces]
 
 
-def free_run(model: SindyModel, piece: Piece, m=None) -> FreeRun:
-    """Free run of one piece (``m``: the model's CasADi form, if already built)."""
+def free_run(model: SindyModel, piece: Piece, m=None, *, with_derivatives: bool = False) -> FreeRun:
+    """Free run of one piece (``m``: the model's CasADi form, if already built); with
+    ``with_derivatives`` also the right-hand side's squared error against the derivative estimates
+    (for the reported sets only: the sweep's many free runs do not need it)."""
     m = m if m is not None else model.to_model("free_run")
     res = simulate(m, piece.t, piece.x[0], piece.u, piece.d)
-    deriv = np.sum((model.rhs(piece.x, piece.u, piece.d) - piece.x_dot) ** 2, axis=0) if piece.x_dot is not None else None
+    deriv = None
+    if with_derivatives and piece.x_dot is not None:
+        deriv = np.sum((model.rhs(piece.x, piece.u, piece.d) - piece.x_dot) ** 2, axis=0)
     if not res.success:
         return FreeRun(piece.name, res.status, res.t_diverged, res.state_diverged, deriv_sse=deriv)
     y = model.algebraic(res.x, piece.u, piece.d)
@@ -119,22 +124,13 @@ def errors(pieces: list[Piece], runs: list[FreeRun], states: list[str], outputs:
         A, B = np.vstack(true), np.vstack(pred)
         for k, c in enumerate(channels):
             rmse[c] = float(M.rmse(A[:, k], B[:, k]))
-            smape[c] = float(M.smape_for_unit(A[:, k], B[:, k], units[c])) if units[c] in _ALLOWED else float(M.smape(A[:, k], B[:, k]))
+            smape[c] = float(M.smape_for_unit(A[:, k], B[:, k], units[c])) if units[c] in UNITS else float(M.smape(A[:, k], B[:, k]))
     else:
         rmse = {c: float("nan") for c in channels}
         smape = {c: float("nan") for c in channels}
     deriv = {s: float(np.sqrt(dsse[j] / dn)) if dn else float("nan") for j, s in enumerate(states)}
     return SetErrors([p.name for p in pieces], [r.status for r in runs], rmse, smape, case_rmse, deriv, channels,
                      [p.name for p, r in zip(pieces, runs) if not r.ok])
-
-
-def _allowed() -> set:
-    from tmscal.data.units import UNITS
-
-    return set(UNITS)
-
-
-_ALLOWED = _allowed()
 
 
 def score(err: SetErrors, scale: dict) -> float:

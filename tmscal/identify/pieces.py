@@ -99,44 +99,46 @@ def resolve_roles(ds: Dataset, overrides) -> Roles:
     return roles
 
 
+def _piece(ds: Dataset, roles: Roles, sl: slice, name: str, attrs: dict) -> Piece:
+    """Rows ``sl`` of the dataset's table as a piece (time from the piece's start)."""
+    block = ds.table.iloc[sl]
+    arrays = []
+    for names in (roles.states, roles.inputs, roles.disturbances, roles.outputs):
+        a = block[names].to_numpy(dtype=float) if names else np.zeros((len(block), 0))
+        bad = ~np.isfinite(a)
+        if bad.any():
+            r, c = np.argwhere(bad)[0]
+            raise DataError(f"dataset {ds.name!r}, case {name!r}: channel {names[c]!r} is not finite at row {r}")
+        arrays.append(a)
+    t = block["t"].to_numpy(dtype=float)
+    return Piece(name, dict(attrs), t - t[0], *arrays)
+
+
+def _attrs(ds: Dataset) -> list[dict]:
+    return [dict(a) for a in ds.cases] if ds.cases else [{} for _ in ds.case_ids()]
+
+
+def whole_cases(ds: Dataset, roles: Roles) -> list[Piece]:
+    """Every case of the dataset as one piece (raw arrays only)."""
+    return [_piece(ds, roles, sl, _label(a, cid), a) for a, cid, sl in zip(_attrs(ds), ds.case_ids(), ds.case_slices())]
+
+
 def cut(ds: Dataset, roles: Roles, split, seed: int) -> dict[str, list[Piece]]:
     """The dataset's pieces for train / validation / test (raw arrays only).
 
     ``split.by = "case"`` deals whole cases (:func:`split_cases`); ``"time"`` cuts every case
     at the fractions of its length (:func:`split_time`).
     """
-    cols = roles
     pieces: dict[str, list[Piece]] = {s: [] for s in SETS}
-    case_ids = ds.case_ids()
-    attrs = [dict(a) for a in ds.cases] if ds.cases else [{} for _ in case_ids]
-    tab = ds.table
-    slices = ds.case_slices()
-
-    def arrays(sl: slice):
-        block = tab.iloc[sl]
-        get = lambda names: block[names].to_numpy(dtype=float) if names else np.zeros((len(block), 0))
-        t = block["t"].to_numpy(dtype=float)
-        return t - t[0], get(cols.states), get(cols.inputs), get(cols.disturbances), get(cols.outputs)
-
-    def piece(name, a, sl):
-        t, x, u, d, y = arrays(sl)
-        for arr, names in ((x, cols.states), (u, cols.inputs), (d, cols.disturbances), (y, cols.outputs)):
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                r, c = np.argwhere(bad)[0]
-                raise DataError(f"dataset {ds.name!r}, case {name!r}: channel {names[c]!r} is not finite at row {r}")
-        return Piece(name, a, t, x, u, d, y)
-
+    case_ids, attrs, slices = ds.case_ids(), _attrs(ds), ds.case_slices()
     if split.by == "case":
-        assign = split_cases(attrs, split.fractions, split.stratify, seed)
-        for s, idx in assign.items():
-            pieces[s] = [piece(_label(attrs[i], case_ids[i]), attrs[i], slices[i]) for i in idx]
-    else:
-        for i, sl in enumerate(slices):
-            parts = split_time(sl.stop - sl.start, split.fractions)
-            for s, part in parts.items():
-                sub = slice(sl.start + part.start, sl.start + part.stop)
-                pieces[s].append(piece(f"{_label(attrs[i], case_ids[i])}:{s}", attrs[i], sub))
+        for s, idx in split_cases(attrs, split.fractions, split.stratify, seed).items():
+            pieces[s] = [_piece(ds, roles, slices[i], _label(attrs[i], case_ids[i]), attrs[i]) for i in idx]
+        return pieces
+    for a, cid, sl in zip(attrs, case_ids, slices):
+        for s, part in split_time(sl.stop - sl.start, split.fractions).items():
+            sub = slice(sl.start + part.start, sl.start + part.stop)
+            pieces[s].append(_piece(ds, roles, sub, f"{_label(a, cid)}:{s}", a))
     return pieces
 
 

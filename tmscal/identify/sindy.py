@@ -22,7 +22,7 @@ from tmscal.data import store
 from tmscal.errors import ConfigError, TmscalError
 from tmscal.identify import evaluate as E
 from tmscal.identify import structure as S
-from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles
+from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles, whole_cases
 from tmscal.identify.refine import Case, refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
@@ -118,38 +118,40 @@ def _divergences(model: SindyModel, pieces: list[Piece]) -> int:
     return sum(not r.ok for r in E.free_run_batch((model, pieces)))
 
 
-def _refine_job(job: tuple) -> tuple[dict, SindyModel | None, list, int]:
-    """Refine one sparse model on training segments; its validation free runs."""
-    model, cases, validation, train, spec, seed = job
+def _refine(model: SindyModel, cases: list[Case], spec, seed: int):
+    """:func:`~tmscal.identify.refine.refine` with the recipe's settings (segments in seconds)."""
     dt = float(cases[0].t[1] - cases[0].t[0])
+    return refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
+                  n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
+
+
+def _refine_job(job: tuple) -> tuple[dict, SindyModel | None]:
+    """Refine one sparse model on segments of the training cases (all states together)."""
+    model, cases, spec, seed = job
     try:
-        res = refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
-                     n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
+        res = _refine(model, cases, spec, seed)
     except TmscalError as exc:
-        return {"status": "failed", "message": str(exc)}, None, [], 0
-    return res.to_dict(), res.model, E.free_run_batch((res.model, validation)), _divergences(res.model, train)
+        return {"status": "failed", "message": str(exc)}, None
+    return res.to_dict(), res.model
 
 
 def _refine_state(job: tuple) -> tuple[int, dict, np.ndarray | None]:
     """Refine state ``j``'s equation alone, the other states fed from measurements."""
     model, j, pieces, spec, seed = job
-    sub = E.decoupled(model, j)
     others = [k for k in range(len(model.states)) if k != j]
     cases = [Case(p.t, p.x[:, [j]], p.u, np.hstack([p.x[:, others], p.d]), p.name) for p in pieces]
-    dt = float(cases[0].t[1] - cases[0].t[0])
     try:
-        res = refine(sub, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
-                     n_segments=spec.n_segments, seed=seed + j, max_iter=spec.max_iter, ridge=spec.ridge)
+        res = _refine(E.decoupled(model, j), cases, spec, seed + j)
     except TmscalError as exc:
         return j, {"status": "failed", "message": str(exc)}, None
     return j, res.to_dict(), res.model.coef[:, 0]
 
 
-def refine_decoupled(model: SindyModel, pieces: list[Piece], spec, seed: int, executor, progress, label) -> tuple[SindyModel, dict]:
+def refine_decoupled(model: SindyModel, pieces: list[Piece], spec, seed: int, executor, progress, label) -> tuple[dict, SindyModel | None]:
     """Refine each state's equation on its own free-run error over training segments, with the
     other states as measured (one small problem per state, in parallel), and assemble the model.
 
-    A state whose refinement fails keeps its sparse-fit coefficients.
+    A state whose refinement fails keeps its sparse-fit coefficients; None if all fail.
     """
     jobs = [(model, j, pieces, spec, seed) for j in range(len(model.states)) if model.active[:, j].any()]
     coef = model.coef.copy()
@@ -166,12 +168,13 @@ def refine_decoupled(model: SindyModel, pieces: list[Piece], spec, seed: int, ex
         "rmse_before": [per_state.get(n, {}).get("rmse_before", [None])[0] for n in model.state_names],
         "rmse_after": [per_state.get(n, {}).get("rmse_after", [None])[0] for n in model.state_names],
     }
-    return model._replace(coef=coef), info
+    return info, (model._replace(coef=coef) if ok else None)
 
 
-def _option(group, threshold, stage, model, runs, info=None, n_train=0) -> Option:
-    return Option(group, threshold, stage, model, runs, sum(not r.ok for r in runs), float("nan"), model.n_active, info,
-                  n_train)
+def _option(group, threshold, stage, model, runs, validation, setup, scale, info=None, n_train=0) -> Option:
+    """An option with its validation score (``runs``: its free runs of ``validation``, in order)."""
+    err = E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units)
+    return Option(group, threshold, stage, model, runs, err.n_diverged, E.score(err, scale), model.n_active, info, n_train)
 
 
 def _sample(pieces: list, limit: int, seed: int) -> list:
@@ -181,57 +184,44 @@ def _sample(pieces: list, limit: int, seed: int) -> list:
     return [pieces[i] for i in idx]
 
 
-def _cases(pieces: list[Piece], limit: int, seed: int) -> list[Case]:
-    return [Case(p.t, p.x, p.u, p.d, p.name) for p in _sample(pieces, limit, seed)]
-
-
-def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> tuple[SindyModel, list[float]]:
+def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> SindyModel:
     """The model whose state ``j`` takes the equation of the λ with the least decoupled RMSE."""
     best = np.argmin(rmse, axis=0)
     coef = np.column_stack([models[b].coef[:, j] for j, b in enumerate(best)])
-    chosen = [float(thresholds[b]) for b in best]
     base = models[0]
-    return base._replace(coef=coef, active=coef != 0, meta={**base.meta, "threshold": chosen, "lambda": "per state"}), chosen
+    return base._replace(coef=coef, active=coef != 0,
+                         meta={**base.meta, "threshold": [float(thresholds[b]) for b in best], "lambda": "per state"})
 
 
 def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale, base=None):
     models, fits, out_thr = fit_models(setup, train, validation, base)
     thresholds = recipe.optimizer.thresholds
-    label = "λ sweep" if group is None else f"λ sweep [{group}]"
+    where = "" if group is None else f" [{group}]"
     probe = _sample(train, STABILITY_TRAIN_CASES, recipe.seed)
-    checked = executor.map(_validate, [(m, validation, probe) for m in models], progress, label)
-    options = [_option(group, t, "sparse", m, runs, n_train=k) for t, m, (runs, _, k) in zip(thresholds, models, checked)]
-    rmse = np.array([d for _, d, _ in checked])
+    checked = executor.map(_validate, [(m, validation, probe) for m in models], progress, f"λ sweep{where}")
+    options = [_option(group, t, "sparse", m, runs, validation, setup, scale, n_train=k)
+               for t, m, (runs, _, k) in zip(thresholds, models, checked)]
     if len(models) > 1:
-        mixed, chosen = _per_state(models, rmse, thresholds)
+        mixed = _per_state(models, np.array([d for _, d, _ in checked]), thresholds)
         options.append(_option(group, float("nan"), "per-state λ", mixed, E.free_run_batch((mixed, validation)),
-                               n_train=_divergences(mixed, probe)))
-        options[-1].refine = {"thresholds": chosen}
-    for o in options:
-        o.score = E.score(E.errors(validation, o.runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
+                               validation, setup, scale, n_train=_divergences(mixed, probe)))
     spec = recipe.refine
-    base = min(options, key=lambda o: o.key)
-    if spec.enabled and spec.mode == "coupled" and base.n_active > spec.max_terms:
-        base.refine = {**(base.refine or {}), "status": "skipped",
-                       "message": f"{base.n_active} active terms > refine.max_terms = {spec.max_terms}"}
-    elif spec.enabled and base.n_active and train and spec.mode == "decoupled":
-        refined, info = refine_decoupled(base.model, _sample(train, REFINE_MAX_CASES, recipe.seed), spec, recipe.seed,
-                                         executor, progress, f"refine per state{'' if group is None else f' [{group}]'}")
-        base.refine = {**(base.refine or {}), "status": info["status"]}
-        if info["status"] == "refined":
-            runs = E.free_run_batch((refined, validation))
-            o = _option(group, base.threshold, "refined", refined, runs, info, n_train=_divergences(refined, probe))
-            o.score = E.score(E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
-            options.append(o)
-    elif spec.enabled and base.n_active and train:
-        cases = _cases(train, REFINE_MAX_CASES, recipe.seed)
-        (info, refined, runs, k), = executor.map(_refine_job, [(base.model, cases, validation, probe, spec, recipe.seed)],
-                                                 progress, f"refine{'' if group is None else f' [{group}]'}")
-        base.refine = {**(base.refine or {}), **info}
-        if refined is not None:
-            o = _option(group, base.threshold, "refined", refined, runs, info, n_train=k)
-            o.score = E.score(E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
-            options.append(o)
+    best = min(options, key=lambda o: o.key)
+    if not (spec.enabled and best.n_active and train):
+        return options, out_thr
+    if spec.mode == "coupled" and best.n_active > spec.max_terms:
+        best.refine = {"status": "skipped", "message": f"{best.n_active} active terms > refine.max_terms = {spec.max_terms}"}
+        return options, out_thr
+    if spec.mode == "decoupled":
+        info, refined = refine_decoupled(best.model, _sample(train, REFINE_MAX_CASES, recipe.seed), spec, recipe.seed,
+                                         executor, progress, f"refine per state{where}")
+    else:
+        cases = [Case(p.t, p.x, p.u, p.d, p.name) for p in _sample(train, REFINE_MAX_CASES, recipe.seed)]
+        (info, refined), = executor.map(_refine_job, [(best.model, cases, spec, recipe.seed)], progress, f"refine{where}")
+    best.refine = info
+    if refined is not None:
+        options.append(_option(group, best.threshold, "refined", refined, E.free_run_batch((refined, validation)),
+                               validation, setup, scale, info, n_train=_divergences(refined, probe)))
     return options, out_thr
 
 
@@ -290,13 +280,8 @@ def _switched(per_group: dict, val: list[Piece], setup, scale, prefer) -> Select
     options = {}
     for g in groups:
         idx = [i for i, p in enumerate(val) if any(p is q for q in va[g])]
-        as_group = []
-        for o in global_opts:
-            runs = [o.runs[i] for i in idx]
-            c = Option(g, o.threshold, f"global {o.stage}", o.model, runs, sum(not r.ok for r in runs), float("nan"),
-                       o.n_active, o.refine, o.n_diverged_train)
-            c.score = E.score(E.errors(va[g], runs, setup.roles.states, setup.roles.outputs, setup.units), scale)
-            as_group.append(c)
+        as_group = [_option(g, o.threshold, f"global {o.stage}", o.model, [o.runs[i] for i in idx], va[g], setup, scale,
+                            o.refine, o.n_diverged_train) for o in global_opts]
         options[g] = opts[g] + as_group
     return _select("switched", groups, options, va, setup, scale, prefer)
 
@@ -310,7 +295,7 @@ def _evaluate(models, attribute, pieces, setup, executor, progress, label) -> E.
     for idx in groups.values():
         m = E.model_for(models, attribute, pieces[idx[0]])
         for chunk in np.array_split(np.array(idx), min(n_batches, len(idx))):
-            jobs.append((m, [pieces[i] for i in chunk]))
+            jobs.append((m, [pieces[i] for i in chunk], True))
             order += list(chunk)
     runs_nested = executor.map(E.free_run_batch, jobs, progress, label)
     runs = [None] * len(pieces)
@@ -392,8 +377,8 @@ def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=Non
     attribute = None if best.kind == "global" else recipe.models.attribute
 
     t2 = time.perf_counter()
-    sets = {"validation": best.validation}
-    for s in ("test", "train"):
+    sets = {}
+    for s in ("validation", "test", "train"):
         sets[s] = _evaluate(best.models, attribute, pieces[s], setup, executor, progress, f"free run: {s}")
     stage_s["evaluate"] = time.perf_counter() - t2
 
@@ -424,22 +409,9 @@ def evaluate_on(result: SindyResult, name: str, executor, progress, store_dir=No
     for c in roles.all:
         if ds.channel(c).unit != result.units[c]:
             raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the model's in {result.units[c]}")
-    pieces = _whole_cases(ds, roles)
+    pieces = whole_cases(ds, roles)
     preprocess(pieces, roles, result.recipe.filter, result.recipe.derivatives)
     return _evaluate(result.selected.models, result.attribute, pieces, result.setup, executor, progress, f"free run: {name}")
-
-
-def _whole_cases(ds, roles) -> list[Piece]:
-    from tmscal.identify.pieces import _label
-
-    out = []
-    attrs = ds.cases or [{} for _ in ds.case_ids()]
-    for a, cid, sl in zip(attrs, ds.case_ids(), ds.case_slices()):
-        block = ds.table.iloc[sl]
-        get = lambda names: block[names].to_numpy(dtype=float) if names else np.zeros((len(block), 0))
-        t = block["t"].to_numpy(dtype=float)
-        out.append(Piece(_label(a, cid), dict(a), t - t[0], get(roles.states), get(roles.inputs), get(roles.disturbances), get(roles.outputs)))
-    return out
 
 
 def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=None) -> dict:
@@ -527,11 +499,10 @@ def metrics(res: SindyResult) -> dict:
     for c in [*res.roles.states, *res.roles.outputs]:
         entry = {}
         for s, err in res.sets.items():
-            pre = {"validation": "validation", "test": "test", "train": "train"}[s]
-            entry[f"{pre}_sim_rmse"] = err.rmse[c]
-            entry[f"{pre}_sim_smape"] = err.smape[c]
+            entry[f"{s}_sim_rmse"] = err.rmse[c]
+            entry[f"{s}_sim_smape"] = err.smape[c]
             if c in err.deriv_rmse:
-                entry[f"{pre}_deriv_rmse"] = err.deriv_rmse[c]
+                entry[f"{s}_deriv_rmse"] = err.deriv_rmse[c]
         out["states"][c] = entry
     out["sets"] = {s: set_summary(err, res.units) for s, err in res.sets.items()}
     out["extrapolation"] = {n: set_summary(err, res.units) for n, err in res.extrapolation.items()}
