@@ -10,6 +10,7 @@ import pytest
 from tmscal.errors import ArtifactError, ConfigError, DataError
 from tmscal.identify.terms import (
     Diff,
+    Exchange,
     Inverse,
     Library,
     Term,
@@ -17,6 +18,7 @@ from tmscal.identify.terms import (
     advection,
     as_pysindy_library,
     combine,
+    exchange,
     family_from_spec,
     inverse,
     joule,
@@ -56,6 +58,7 @@ def bev_library() -> Library:
         ram_air(["T_5", "T_6"], "T_amb", "v"),
         joule(["I_bat"]),
         products(["V2"], advection(["m_4"], pairs[:1])),
+        products(exchange(["m_8"], [2.0, 8.0]), ["T_2"]),
     )
 
 
@@ -80,6 +83,7 @@ def test_numeric_and_casadi_evaluation_agree(sym):
         "1/max(m_1,0.5)": 1 / np.maximum(col["m_1"], 0.5),
         "P_ED*T_amb": col["P_ED"] * col["T_amb"],
         "1": np.ones(500),
+        "xchg(m_8,2)*T_2": -col["m_8"] * np.expm1(-2.0 / col["m_8"]) * col["T_2"],
     }
     for name, expected in hand.items():
         np.testing.assert_allclose(theta[:, lib.names.index(name)], expected, rtol=1e-15)
@@ -100,6 +104,24 @@ def test_names_of_each_family():
         "1", "x", "y", "z", "x^2", "x*y", "x*z", "y^2", "y*z", "z^2"
     ]
     assert [t.name for t in products(["V1", "V2"], ["T_1", "T_2"])] == ["V1*T_1", "V1*T_2", "V2*T_1", "V2*T_2"]
+
+
+def test_exchange_is_the_eps_ntu_flow_of_an_exchanger_against_a_sink():
+    # C*(1-exp(-UA/C)) with C = c*m and a = UA/c: m at low flow, a at high flow, 0 for no flow
+    lib = Library(exchange(["m"], [4.0]), ["m"])
+    m = np.array([0.0, -1.0, 1e-6, 0.04, 4.0, 400.0, 4e6])
+    got = lib.evaluate(m[:, None])[:, 0]
+    np.testing.assert_allclose(got[:2], 0.0, atol=1e-11)
+    np.testing.assert_allclose(got[2:4], m[2:4], rtol=1e-12)  # exp(-100) is below rounding
+    assert got[4] == pytest.approx(4.0 * (1 - np.exp(-1.0)), rel=1e-15)
+    assert got[5] == pytest.approx(4.0 * (1 - 0.5 * 4 / 400 + (4 / 400) ** 2 / 6), rel=1e-6)
+    assert got[6] == pytest.approx(4.0, rel=1e-6)
+    assert lib.names == ["xchg(m,4)"]
+    with pytest.raises(ConfigError, match="scale must be finite and > 0"):
+        Exchange("m", 0.0)
+    with pytest.raises(ConfigError, match="distinct"):
+        exchange(["m"], [1.0, 1.0])
+    assert family_from_spec({"kind": "exchange", "flows": ["m"], "scales": [4]}) == list(lib.terms)
 
 
 def test_polynomial_matches_pysindy_order_and_values():

@@ -5,6 +5,8 @@ integer power. A factor is one of
 
 * :class:`Var` ``T_1`` -- a variable;
 * :class:`Diff` ``(T_2-T_1)`` -- the difference of two variables;
+* :class:`Exchange` ``xchg(m_8,4)`` -- ``m_8*(1-exp(-4/m_8))``, the ε-NTU heat-carrying flow
+  of an exchanger against an isothermal sink (saturating in the flow);
 * :class:`Inverse` ``1/(T_1+273.15)`` or ``1/max(m_1,0.5)`` -- the inverse of a variable plus
   a stated offset, optionally clipped below at a floor. Inverse terms are allowed only of
   channels that stay positive, and the declaration is part of the term and its name: a
@@ -25,6 +27,7 @@ Term families (what a recipe declares; each returns a list of terms):
 :func:`inverse` ``(vars, offset, floor)``       ``1/(v+offset)`` or ``1/max(v+offset,floor)``
 :func:`advection` ``(flows, pairs)``            ``m_k*(T_i-T_j)`` for every flow and pair
 :func:`valve_advection` ``(valves, flows, pairs)``  ``V*m_k*(T_i-T_j)``
+:func:`exchange` ``(flows, scales, pairs)``     ``m*(1-exp(-a/m))[*(T_i-T_j)]``: an exchanger
 :func:`ram_air` ``(temps, ambient, speed)``     ``(T_i-T_amb)*v``
 :func:`joule` ``(currents)``                    ``I^2``
 :func:`products` ``(a, b)``                     every term of ``a`` times every term of ``b``
@@ -180,7 +183,53 @@ class Inverse:
         return {"kind": "inv", "var": self.name, "offset": float(self.offset), "floor": self.floor}
 
 
-Factor = Var | Diff | Inverse
+@dataclass(frozen=True)
+class Exchange:
+    """``m*(1-exp(-a/m))``: the flow ``m`` as an exchanger against an isothermal sink carries it.
+
+    The ε-NTU heat of a stream of capacity rate ``C = c*m`` through an exchanger of
+    conductance ``UA`` against a constant temperature (an evaporating refrigerant, a solid) is
+    ``C*(1-exp(-UA/C))*(T_in-T_sink) = c*m*(1-exp(-a/m))*(T_in-T_sink)`` with ``a = UA/c``,
+    the conductance in flow units. The factor tends to ``m`` at low flow (the stream leaves
+    at the sink temperature) and to ``a`` at high flow (the exchanger limits); a few values
+    of ``a`` spanning the plausible conductance give the regression a basis for it.
+    ``m <= 0`` gives 0.
+    """
+
+    name: str
+    scale: float
+
+    def __post_init__(self):
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise ConfigError(f"exchange of {self.name!r}: scale must be finite and > 0, got {self.scale}")
+
+    @property
+    def variables(self) -> tuple[str, ...]:
+        return (self.name,)
+
+    def label(self, power: int) -> str:
+        base = f"xchg({self.name},{_num(self.scale)})"
+        return base if power == 1 else f"{base}^{power}"
+
+    def value(self, col: Mapping):
+        v = col[self.name]
+        if isinstance(v, (ca.SX, ca.MX)):
+            v = ca.fmax(v, _TINY_FLOW)
+            return -v * ca.expm1(-self.scale / v)
+        v = np.maximum(v, _TINY_FLOW)
+        return -v * np.expm1(-self.scale / v)
+
+    def key(self, unsigned: bool = False) -> tuple:
+        return ("xchg", self.name, float(self.scale))
+
+    def to_dict(self) -> dict:
+        return {"kind": "xchg", "var": self.name, "scale": float(self.scale)}
+
+
+_TINY_FLOW = 1e-12
+"""Below this an :class:`Exchange` factor's flow counts as zero (``m*(1-exp(-a/m)) -> m``)."""
+
+Factor = Var | Diff | Inverse | Exchange
 
 
 def _factor_from_dict(d: Mapping) -> Factor:
@@ -193,9 +242,11 @@ def _factor_from_dict(d: Mapping) -> Factor:
         if kind == "inv":
             floor = d.get("floor")
             return Inverse(str(d["var"]), float(d.get("offset", 0.0)), None if floor is None else float(floor))
+        if kind == "xchg":
+            return Exchange(str(d["var"]), float(d["scale"]))
     except (KeyError, TypeError, ValueError, ConfigError) as e:
         raise ArtifactError(f"term factor {dict(d)}: {e}") from None
-    raise ArtifactError(f"term factor {dict(d)}: kind must be 'var', 'diff' or 'inv'")
+    raise ArtifactError(f"term factor {dict(d)}: kind must be 'var', 'diff', 'inv' or 'xchg'")
 
 
 # --- terms -----------------------------------------------------------------------------------
@@ -389,6 +440,24 @@ def valve_advection(valves: Sequence[str], flows: Sequence[str], pairs) -> list[
     return [Term.of(v).times(t) for v in valves for t in advection(flows, pairs)]
 
 
+def exchange(flows: Sequence[str], scales: Sequence[float], pairs=None) -> list[Term]:
+    """``xchg(m,a) = m*(1-exp(-a/m))`` for every flow and scale ``a`` (flow-major order), or
+    ``xchg(m,a)*(T_i-T_j)`` for every pair when ``pairs`` are given.
+
+    The heat an exchanger of conductance ``a`` (in flow units, ``UA/(ρ·c_p)``) takes from the
+    flow ``m`` into an isothermal sink, or from a solid at ``T_i`` into the flow entering at
+    ``T_j`` (see :class:`Exchange`): linear in ``m`` at low flow, saturating at high flow,
+    which no polynomial in ``m`` follows over both. Without pairs, multiply by temperatures
+    with ``products``.
+    """
+    flows = _names(flows, "exchange")
+    scales = [float(a) for a in (scales if isinstance(scales, (list, tuple)) else [scales])]
+    if not scales or len(set(scales)) != len(scales):
+        raise ConfigError(f"exchange: scales must be a non-empty list of distinct values, got {scales!r}")
+    diffs = [None] if pairs is None else _pairs(pairs, "exchange")
+    return [Term.of(Exchange(m, a), *([d] if d else [])) for m in flows for a in scales for d in diffs]
+
+
 def ram_air(temps: Sequence[str], ambient: str, speed: str) -> list[Term]:
     """``(T_i-T_amb)*v`` for each temperature: heat rejected by air the vehicle speed drives."""
     temps = _names(temps, "ram_air")
@@ -413,6 +482,7 @@ _FAMILIES = {
     "inverse": (inverse, {"vars"}, {"offset", "floor"}),
     "advection": (advection, {"flows", "pairs"}, set()),
     "valve_advection": (valve_advection, {"valves", "flows", "pairs"}, set()),
+    "exchange": (exchange, {"flows", "scales"}, {"pairs"}),
     "ram_air": (ram_air, {"temps", "ambient", "speed"}, set()),
     "joule": (joule, {"currents"}, set()),
     "products": (products, {"a", "b"}, set()),
