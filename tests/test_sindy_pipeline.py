@@ -15,7 +15,7 @@ from browser import assert_renders_cleanly
 from tmscal.cli.main import run
 from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
-from tmscal.identify.sindy import headline, identify
+from tmscal.identify.sindy import Option, headline, identify, pick
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.recipes import load_recipe
@@ -131,6 +131,7 @@ def test_daisy_report_renders_cleanly(daisy_run):
         ("identify", ['channels.states=["nope"]'], "channels ['nope'] are not in dataset 'daisy-heating'; it has ['u', 'y']"),
         ("identify", ["optimizer.bogus=1"], "unknown key 'optimizer.bogus'"),
         ("identify", ['models.candidates=["per_configuration"]'], "per_configuration, but case 'daisy-99-001-heating-system:train' has no attribute 'configuration'"),
+        ("identify", ['models.candidates=["switched"]'], "'switched' needs 'global' and 'per_configuration' listed too"),
         ("identify", ["split.by=case"], "split by case needs at least 3 cases, the dataset has 1"),
         ("identify", ["optimizer.thresholds=[0.01, -1]"], "thresholds must be a non-empty list of positive numbers"),
         ("validate", [], "kind 'sindy' is a recipe for `tmscal identify`, not `tmscal validate`"),
@@ -146,6 +147,18 @@ def test_bad_inputs_exit_2_naming_the_problem(tmp_path, capsys, command, sets, m
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err, err
     assert "Traceback" not in err
+
+
+def test_pick_takes_the_refined_model_only_when_it_diverges_no_more_than_the_best():
+    def opt(stage, div, score, n=10):
+        return Option(None, 0.1, stage, None, [], div, score, n)
+
+    sparse, refined = opt("sparse", 0, 0.010), opt("refined", 0, 0.012)
+    assert pick([sparse, refined]) is sparse  # validation decides
+    assert pick([sparse, refined], "refined") is refined  # the output-error fit is preferred
+    diverging = opt("refined", 1, 0.001)
+    assert pick([sparse, diverging]) is sparse and pick([sparse, diverging], "refined") is sparse
+    assert pick([opt("sparse", 0, 0.01, n=12), opt("sparse", 0, 0.01, n=8)]).n_active == 8  # fewer terms on a tie
 
 
 # --- d. and e. a small BEV run ---------------------------------------------------------------

@@ -48,6 +48,8 @@ class Piece:
     x_dot : ndarray, shape (n, n_x)
         Time derivatives of the filtered states.
     u : ndarray, shape (n, n_u)
+        The inputs the model reads: the commands, or their actuator lags
+        (:mod:`tmscal.identify.input_lags`), then ``u_cmd`` holds the commands.
     d : ndarray, shape (n, n_d)
     y_raw, y : ndarray, shape (n, n_y)
         Measured and filtered algebraic outputs.
@@ -63,6 +65,7 @@ class Piece:
     x: np.ndarray = field(default=None)
     x_dot: np.ndarray = field(default=None)
     y: np.ndarray = field(default=None)
+    u_cmd: np.ndarray = field(default=None)
 
     @property
     def n(self) -> int:

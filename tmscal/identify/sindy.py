@@ -22,6 +22,7 @@ from tmscal.data import store
 from tmscal.errors import ConfigError, TmscalError
 from tmscal.identify import evaluate as E
 from tmscal.identify import structure as S
+from tmscal.identify.input_lags import apply_lags, choose_lags
 from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles, whole_cases
 from tmscal.identify.refine import Case, refine
 from tmscal.identify.sindy_model import SindyModel
@@ -34,6 +35,9 @@ from tmscal.recipes import runner, set_dotted
 
 REFINE_MAX_CASES = 60
 """Training pieces the refinement draws its segments from (all when fewer)."""
+
+LAG_MAX_CASES = 60
+"""Training pieces the actuator lags are chosen on (half as many validation pieces; all when fewer)."""
 
 STABILITY_TRAIN_CASES = 60
 """Training pieces every candidate is also free-run on: a divergence there rejects it like one
@@ -105,6 +109,8 @@ class SindyResult:
     output_thresholds: dict = field(default_factory=dict)
     stage_s: dict = field(default_factory=dict)
     state_scale: dict = field(default_factory=dict)
+    input_lags: dict = field(default_factory=dict)  # channel -> τ (s) the model's inputs are lagged by
+    lag_history: list = field(default_factory=list)
 
 
 def _validate(job: tuple) -> tuple[list, np.ndarray, int]:
@@ -225,12 +231,16 @@ def _sweep_group(setup, group, train, validation, recipe, executor, progress, sc
     return options, out_thr
 
 
-def _select(kind, groups, options_by_group, validation_by_group, setup, scale, prefer="validation") -> Selection:
-    def pick(opts):
-        refined = [o for o in opts if o.stage == "refined"]
-        return refined[0] if prefer == "refined" and refined else min(opts, key=lambda o: o.key)
+def pick(options: list[Option], prefer: str = "validation") -> Option:
+    """The option of least :attr:`Option.key` (no divergence, then validation score, then size);
+    with ``prefer = "refined"`` the refined one instead, unless it diverges more often than that."""
+    best = min(options, key=lambda o: o.key)
+    refined = [o for o in options if o.stage == "refined" and o.key[0] <= best.key[0]]
+    return refined[0] if prefer == "refined" and refined else best
 
-    chosen = {g: pick(options_by_group[g]) for g in groups}
+
+def _select(kind, groups, options_by_group, validation_by_group, setup, scale, prefer="validation") -> Selection:
+    chosen = {g: pick(options_by_group[g], prefer) for g in groups}
     pieces = [p for g in groups for p in validation_by_group[g]]
     runs = [r for g in groups for r in chosen[g].runs]
     err = E.errors(pieces, runs, setup.roles.states, setup.roles.outputs, setup.units)
@@ -241,7 +251,7 @@ def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: E
     """Sweep, refine, validate and select over the recipe's candidate kinds."""
     sweep, candidates, out_thr, per_group = [], [], {}, {}
     train, val = pieces["train"], pieces["validation"]
-    for kind in recipe.models.candidates:
+    for kind in (k for k in recipe.models.candidates if k != "switched"):
         if kind == "global":
             groups = [None]
             tr, va = {None: train}, {None: val}
@@ -265,7 +275,7 @@ def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: E
             sweep += opts[g]
         candidates.append(_select(kind, groups, opts, va, setup, scale, recipe.refine.prefer))
         per_group[kind] = (groups, opts, va)
-    if len(per_group) == 2:
+    if "switched" in recipe.models.candidates:
         candidates.append(_switched(per_group, val, setup, scale, recipe.refine.prefer))
     best = min(candidates, key=lambda c: c.key)
     return best, candidates, sweep, out_thr
@@ -367,6 +377,14 @@ def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=Non
     stage_s["preprocess"] = time.perf_counter() - t0
     relations, corr, reduction = _structure(recipe, roles, pieces)
     setup = _setup(recipe, ds, roles, pieces["train"], relations)
+    lags, lag_history = {}, []
+    if recipe.input_lags.channels:
+        t_lag = time.perf_counter()
+        lags, lag_history = choose_lags(setup, _sample(pieces["train"], LAG_MAX_CASES, recipe.seed),
+                                        _sample(pieces["validation"], LAG_MAX_CASES // 2, recipe.seed), recipe.input_lags, progress)
+        for s in ("train", "validation", "test"):
+            apply_lags(pieces[s], roles.inputs, lags)
+        stage_s["input_lags"] = time.perf_counter() - t_lag
     train_x = np.vstack([p.x_raw for p in pieces["train"]])
     spread = train_x.std(axis=0)
     scale = {s: float(spread[j]) if spread[j] > 0 else 1.0 for j, s in enumerate(roles.states)}
@@ -381,10 +399,12 @@ def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=Non
     for s in ("validation", "test", "train"):
         sets[s] = _evaluate(best.models, attribute, pieces[s], setup, executor, progress, f"free run: {s}")
     stage_s["evaluate"] = time.perf_counter() - t2
+    for m in best.models.values():
+        m.meta["input_lags_s"] = lags
 
     result = SindyResult(recipe, ds, roles, setup.units, pieces, setup, sweep, candidates, best, attribute, sets,
                          relations=relations, correlation=corr, reduction=reduction, output_thresholds=out_thr,
-                         state_scale=scale)
+                         state_scale=scale, input_lags=lags, lag_history=lag_history)
     t3 = time.perf_counter()
     for name in recipe.evaluate.datasets:
         result.extrapolation[name] = evaluate_on(result, name, executor, progress, store_dir)
@@ -411,6 +431,8 @@ def evaluate_on(result: SindyResult, name: str, executor, progress, store_dir=No
             raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the model's in {result.units[c]}")
     pieces = whole_cases(ds, roles)
     preprocess(pieces, roles, result.recipe.filter, result.recipe.derivatives)
+    if result.input_lags:
+        apply_lags(pieces, roles.inputs, result.input_lags)
     return _evaluate(result.selected.models, result.attribute, pieces, result.setup, executor, progress, f"free run: {name}")
 
 
@@ -509,6 +531,7 @@ def metrics(res: SindyResult) -> dict:
     if res.extrapolation:
         out["extrapolation_all"] = _worst(list(out["extrapolation"].values()))
     out["relations"] = [r.text() for r in res.relations]
+    out["input_lags_s"] = res.input_lags
     out["comparison"] = {row["name"]: {k: v for k, v in row.items() if k not in ("name", "set")} for row in res.comparison}
     out["wall_s"] = res.stage_s
     return out

@@ -346,25 +346,37 @@ class SindyModel(SignalNames):
             xdot.append(xj / r.factor if r is not None else xj)
         return ca.vertcat(*xdot) if xdot else type(x)(0, 1), ca.vertcat(*y) if y else type(x)(0, 1)
 
-    def to_model(self, name: str, parametric: bool = False) -> Model:
+    def to_model(self, name: str, parametric: bool = False, commands: bool = False) -> Model:
         """The model as a :class:`~tmscal.models.protocol.Model` with CasADi ``f`` and ``h``.
 
         ``h`` returns the states, then the algebraic outputs. With ``parametric=True`` the
         active state coefficients are the parameters ``p`` (:attr:`theta`, named by
         :attr:`theta_names`), so ``f`` can be differentiated with respect to them; otherwise
-        they are constants and ``p`` is empty.
+        they are constants and ``p`` is empty. The equations read the inputs as fitted: the
+        actuator positions when the fit lagged the commands (``meta["input_lags_s"]``). With
+        ``commands=True`` the inputs are the commands instead, and each lagged input's actuator
+        ``τ·ż = u − z`` is a state ``<input>_act`` after the others (start it at the first command).
         """
-        x = ca.SX.sym("x", len(self.states))
+        lags = {k: float(v) for k, v in self.meta.get("input_lags_s", {}).items() if v > 0} if commands else {}
+        nx = len(self.states)
+        lagged = [k for k, s in enumerate(self.inputs) if s.name in lags]
+        x = ca.SX.sym("x", nx + len(lagged))
         u = ca.SX.sym("u", len(self.inputs))
         d = ca.SX.sym("d", len(self.disturbances))
         p = ca.SX.sym("p", int(self.active.sum()) if parametric else 0)
-        xdot, y = self._expressions(x, u, d, p if parametric else None)
+        act = {k: x[nx + i] for i, k in enumerate(lagged)}
+        seen = ca.vertcat(*[act.get(k, u[k]) for k in range(len(self.inputs))]) if self.inputs else u
+        xdot, y = self._expressions(x[:nx], seen, d, p if parametric else None)
+        xdot = ca.vertcat(xdot, *[(u[k] - act[k]) / lags[self.inputs[k].name] for k in lagged])
+        actuators = tuple(Signal(f"{self.inputs[k].name}_act", self.inputs[k].unit, self.inputs[k].lower, self.inputs[k].upper)
+                          for k in lagged)
         params = tuple(Signal(n) for n in self.theta_names) if parametric else ()
         return Model.from_expressions(
-            name, x=x, u=u, d=d, p=p, xdot=xdot, y=ca.vertcat(x, y),
-            states=self.states, inputs=self.inputs, disturbances=self.disturbances,
+            name, x=x, u=u, d=d, p=p, xdot=xdot, y=ca.vertcat(x[:nx], y),
+            states=self.states + actuators, inputs=self.inputs, disturbances=self.disturbances,
             outputs=self.states + self.outputs, params=params, p_value=self.theta if parametric else [],
-            meta={"kind": MODEL_KIND, "integrator": "rk4", "n_active": self.n_active, "parametric": parametric},
+            meta={"kind": MODEL_KIND, "integrator": "rk4", "n_active": self.n_active, "parametric": parametric,
+                  "input_lags_s": lags},
         )
 
     # text ------------------------------------------------------------------------------------
@@ -443,8 +455,8 @@ class SindyModel(SignalNames):
         """Write :meth:`to_model` as a generic ``tmscal.model`` artifact of kind ``"sindy"``,
         which :func:`tmscal.models.artifacts.load_model` rebuilds."""
         payload, arrays = self.to_payload()
-        build = {"sindy": payload, "parametric": parametric}
-        return save_model(path, self.to_model(name, parametric), MODEL_KIND, build, arrays)
+        build = {"sindy": payload, "parametric": parametric, "commands": True}
+        return save_model(path, self.to_model(name, parametric, commands=True), MODEL_KIND, build, arrays)
 
 
 def _dot(theta, mask: np.ndarray, c):
@@ -476,7 +488,8 @@ def _sum_text(c: np.ndarray, mask: np.ndarray, names: list[str], precision: int)
 def _build_from_record(record: ModelRecord) -> Model:
     """The ``load_model`` builder of kind ``"sindy"``."""
     model = SindyModel.from_payload(record.build["sindy"], record.arrays, where=f"model {record.name!r}")
-    return model.to_model(record.name, parametric=bool(record.build.get("parametric", False)))
+    return model.to_model(record.name, parametric=bool(record.build.get("parametric", False)),
+                          commands=bool(record.build.get("commands", False)))
 
 
 register_model_kind(MODEL_KIND, _build_from_record)

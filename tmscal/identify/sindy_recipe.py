@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from tmscal.recipes import Recipe, Section, register
@@ -100,6 +101,26 @@ class OptimizerSpec(Section):
         return sorted(v)
 
 
+class InputLagsSpec(Section):
+    channels: list[str] = Field(
+        default_factory=list,
+        description="inputs read through a first-order actuator lag tau*z' = u - z (exact for held commands)",
+    )
+    grid_s: list[float] = Field(
+        default_factory=lambda: [0.25 * k for k in range(21)],
+        description="time constants (s) tried per channel; each is chosen by the least-squares fit of the output "
+                    "equations (the state equations without outputs) on training data, scored on validation",
+    )
+    sweeps: int = Field(default=2, ge=1, description="coordinate-descent passes over the channels")
+
+    @field_validator("grid_s")
+    @classmethod
+    def _grid(cls, v):
+        if not v or any(not (np.isfinite(t) and t >= 0) for t in v):
+            raise ValueError("input_lags.grid_s must be a non-empty list of time constants >= 0")
+        return sorted(set(float(t) for t in v))
+
+
 class SplitSpec(Section):
     by: Literal["case", "time"] = "case"
     fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
@@ -133,13 +154,23 @@ class RefineSpec(Section):
 
 
 class ModelsSpec(Section):
-    candidates: list[Literal["global", "per_configuration"]] = Field(default_factory=lambda: ["global"])
+    candidates: list[Literal["global", "per_configuration", "switched"]] = Field(
+        default_factory=lambda: ["global"],
+        description="'switched' takes, per configuration, the better on validation of its own and the global "
+                    "model; it needs both 'global' and 'per_configuration' listed",
+    )
     attribute: str = "configuration"
     borrow: bool = Field(
         default=True,
         description="fit each configuration's state equations as sparse corrections of the selected global model "
                     "(a configuration with few cases borrows strength from all); needs 'global' listed first",
     )
+
+    @model_validator(mode="after")
+    def _switched_needs_both(self):
+        if "switched" in self.candidates and not {"global", "per_configuration"} <= set(self.candidates):
+            raise ValueError("models.candidates: 'switched' needs 'global' and 'per_configuration' listed too")
+        return self
 
 
 class StructureSpec(Section):
@@ -168,6 +199,7 @@ class SindyRecipe(Recipe):
     optimizer: OptimizerSpec = Field(default_factory=OptimizerSpec)
     split: SplitSpec = Field(default_factory=SplitSpec)
     refine: RefineSpec = Field(default_factory=RefineSpec)
+    input_lags: InputLagsSpec = Field(default_factory=InputLagsSpec)
     models: ModelsSpec = Field(default_factory=ModelsSpec)
     structure: StructureSpec = Field(default_factory=StructureSpec)
     compare: list[CompareSpec] = Field(default_factory=list)

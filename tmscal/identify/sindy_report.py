@@ -171,6 +171,14 @@ def _structure(doc, res):
                               [[r.text(), r.r2, r.rmse, r.max_abs_error] for r in res.relations]))
     else:
         s.text.append("No fixed relation among the outputs.")
+    if res.input_lags:
+        before, best = res.lag_history[0]["score"], min(h["score"] for h in res.lag_history)
+        s.tables.append(Table("Actuator lags of the inputs", ["input", "τ [s]"], [[c, t] for c, t in res.input_lags.items()],
+                              note=f"chosen from {res.recipe.input_lags.grid_s} s by coordinate descent on the validation error "
+                                   f"of the least-squares fit of the output equations (the state equations without outputs): {before:.4g} "
+                                   f"without lags, {best:.4g} with them. The equations read the lagged commands (the actuator "
+                                   "positions); the model of the commands, SindyModel.to_model(commands=True), carries each "
+                                   "actuator as a state."))
     if res.correlation is not None:
         C, names = res.correlation
         s.figures.append(HeatmapFigure("Correlation of states and outputs (training)", names, names, np.asarray(C), -1.0, 1.0))
