@@ -119,7 +119,11 @@ def test_stlsq_sweep_equals_single_fits(random_problem):
         np.testing.assert_array_equal(fit.coef, single.coef)
     assert [f.n_active for f in sweep] == sorted([f.n_active for f in sweep], reverse=True)
     assert sweep[-1].n_active < sweep[0].n_active
-    json.dumps(sweep[0].to_dict())  # plain JSON for summary.json
+    json.dumps(sweep[0].to_dict(), allow_nan=False)  # plain JSON for summary.json
+    # a λ that drops every term solves no system: no condition number, and still plain JSON
+    empty = stlsq_sweep(G, b, len(x), [1e9])[0]
+    assert empty.n_active == 0 and empty.to_dict()["max_condition"] is None
+    json.dumps(empty.to_dict(), allow_nan=False)
 
 
 def test_polynomial_terms_are_pysindys_terms_in_pysindys_order():

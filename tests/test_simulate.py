@@ -203,6 +203,7 @@ def test_disturbances_and_parameters_enter():
 
 
 def test_step_function_is_cached_and_matches_simulate():
+    casadi_tools._cache.clear()  # a full cache (earlier tests) would evict one entry per new one
     model = linear_model(A_STIFF, B_STIFF)
     F = step_function(model, 1.0, 23)
     assert step_function(model, 1.0, 23) is F

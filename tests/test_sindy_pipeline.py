@@ -174,10 +174,12 @@ def test_small_bev_run_does_not_diverge_and_tracks_temperatures(bev):
     h = headline(bev)
     assert h["model_selected"] == "global"
     assert h["n_diverged_validation"] == 0 and h["n_diverged_test"] == 0
-    # measured 0.644 K mean, 1.09 K worst, 1.78 % flow SMAPE (seed 0, shipped dataset, no refinement)
+    # measured 0.584 K mean, 0.987 K worst, 0.97 % flow SMAPE (seed 0, shipped dataset, no refinement;
+    # 1.78 % before the inputs were lagged by their actuators)
     assert h["mean_test_sim_rmse_temperature"] < 1.0
     assert h["max_test_sim_rmse_temperature"] < 2.0
-    assert h["mean_test_sim_smape_flow"] < 3.0
+    assert h["mean_test_sim_smape_flow"] < 1.3
+    assert bev.input_lags == {"V1": 2.5, "V2": 3.0, "V3": 3.0, "P_ED": 1.5, "P_Bat": 2.0}  # the plant's + 0.5 s (filtered flows)
 
 
 def test_no_case_is_in_two_sets(bev):

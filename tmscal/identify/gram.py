@@ -115,7 +115,8 @@ class SparseFit(SolveResult):
             "alpha": self.alpha,
             "n_samples": self.n_samples,
             "n_active": self.n_active,
-            "max_condition": self.max_condition,
+            # None when no system was solved (every term thresholded away): JSON has no NaN
+            "max_condition": self.max_condition if np.isfinite(self.max_condition) else None,
         }
 
 
