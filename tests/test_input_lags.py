@@ -91,3 +91,14 @@ def test_model_of_commands_carries_the_actuator_as_a_state(lagged_store):
     # misses of the position moving within it: at most half a step of x's rate, 0.05/s here
     assert np.max(np.abs(b.x[:, 0] - a.x[:, 0])) < 0.05
     assert np.max(np.abs(b.x[:, 0] - a.x[:, 0])) > 1e-3  # and they are different computations
+
+
+def test_without_outputs_the_lag_is_chosen_on_the_state_equations(lagged_store):
+    spec = {"kind": "sindy", "dataset": "lagged", "channels": {"outputs": []}, "derivatives": {"method": "central"},
+            "library": {"degree": 1}, "optimizer": {"thresholds": [0.01]},
+            "split": {"by": "time", "fractions": [0.6, 0.2, 0.2]}, "refine": {"enabled": False},
+            "input_lags": {"channels": ["u"], "grid_s": [0, 1, 2, 3, 4]}}
+    res = identify(SindyRecipe.model_validate(spec), store_dir=lagged_store)
+    # measured 3 s: a central difference is the mean rate over two steps, which reads as about a
+    # second more lag; the output equations (above) see the lag itself
+    assert res.roles.outputs == [] and res.input_lags["u"] in (2.0, 3.0)

@@ -32,23 +32,17 @@ def apply_lags(pieces: list[Piece], inputs: list[str], lags: dict[str, float]) -
 def _problem(setup: FitSetup):
     """``(theta_of, target_of)``: the output equations, or the state equations without outputs."""
     roles = setup.roles
-    if roles.outputs:
-        lib = setup.output_library
+    lib = setup.output_library if roles.outputs else setup.library
 
-        def theta_of(p):
-            return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
+    def theta_of(p):
+        return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
 
-        def target_of(p):
-            cols = _scaled_cols([roles.outputs], [p.y], setup.rescales)
-            return np.column_stack([cols[n] for n in roles.outputs])
-    else:
-        lib = setup.library
-
-        def theta_of(p):
-            return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
-
-        def target_of(p):
+    def target_of(p):
+        if not roles.outputs:
             return p.x_dot
+        cols = _scaled_cols([roles.outputs], [p.y], setup.rescales)
+        return np.column_stack([cols[n] for n in roles.outputs])
+
     return theta_of, target_of
 
 
