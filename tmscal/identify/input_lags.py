@@ -15,7 +15,7 @@ import numpy as np
 from tmscal.errors import ConfigError
 from tmscal.identify.gram import accumulate_gram
 from tmscal.identify.pieces import Piece
-from tmscal.identify.sparse_fit import FitSetup, _scaled_cols, _theta
+from tmscal.identify.sparse_fit import FitSetup, output_regression, state_regression
 from tmscal.progress import of
 from tmscal.signals.lags import first_order_lag
 
@@ -29,27 +29,17 @@ def apply_lags(pieces: list[Piece], inputs: list[str], lags: dict[str, float]) -
         p.u = first_order_lag(p.u_cmd, tau, float(p.t[1] - p.t[0])) if p.n > 1 else p.u_cmd.copy()
 
 
-def _problem(setup: FitSetup):
-    """``(theta_of, target_of)``: the output equations, or the state equations without outputs."""
-    roles = setup.roles
-    lib = setup.output_library if roles.outputs else setup.library
-
-    def theta_of(p):
-        return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
-
-    def target_of(p):
-        if not roles.outputs:
-            return p.x_dot
-        cols = _scaled_cols([roles.outputs], [p.y], setup.rescales)
-        return np.column_stack([cols[n] for n in roles.outputs])
-
-    return theta_of, target_of
+def _regression(setup: FitSetup):
+    """The output equations, or the state equations when there are no outputs."""
+    if setup.roles.outputs:
+        return output_regression(setup, setup.roles.outputs)
+    return state_regression(setup, np.zeros((len(setup.output_library), 0)))
 
 
 def lag_score(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> float:
     """Validation error of the least-squares fit on ``train`` with the pieces' current inputs:
     the squared error summed over targets, each over its validation variance."""
-    theta_of, target_of = _problem(setup)
+    theta_of, target_of = _regression(setup)
     gram = accumulate_gram((theta_of(p), target_of(p)) for p in train)
     norms = np.sqrt(np.diag(gram.G))
     live = norms > 0
@@ -66,7 +56,8 @@ def lag_score(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> f
 
 def choose_lags(setup: FitSetup, train: list[Piece], validation: list[Piece], spec, progress=None) -> tuple[dict, list]:
     """Each of ``spec.channels``' time constants from ``spec.grid_s`` by coordinate descent on
-    :func:`lag_score`; the pieces are left lagged by the choice.
+    :func:`lag_score`. The pieces given are left lagged by the last candidate tried: apply the
+    choice with :func:`apply_lags` to every set.
 
     Returns
     -------
@@ -100,5 +91,4 @@ def choose_lags(setup: FitSetup, train: list[Piece], validation: list[Piece], sp
                     if s < best:
                         best, lags = s, trial
                     advance(1)
-    apply_lags(both, inputs, lags)
     return lags, history

@@ -142,6 +142,40 @@ def _gram(pieces, theta_of, target_of) -> Gram:
     return accumulate_gram((theta_of(p), target_of(p)) for p in pieces)
 
 
+def output_regression(setup: FitSetup, outputs: list[str]):
+    """``(theta_of, target_of)`` of the output equations of ``outputs``: a piece's library
+    columns (from its states, inputs and disturbances) and its rescaled output readings."""
+    roles, lib = setup.roles, setup.output_library
+
+    def theta_of(p):
+        return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
+
+    def target_of(p):
+        cols = _scaled_cols([roles.outputs], [p.y], setup.rescales)
+        return np.column_stack([cols[n] for n in outputs])
+
+    return theta_of, target_of
+
+
+def state_regression(setup: FitSetup, out_coef: np.ndarray):
+    """``(theta_of, target_of)`` of the state equations: library columns with the outputs as the
+    output equations ``out_coef`` predict them, and the (rescaled) state derivatives."""
+    roles, lib = setup.roles, setup.library
+    probe = _model(setup, np.zeros((len(lib), len(roles.states))), out_coef, {})
+    resc = {r.channel: r for r in setup.rescales}
+    factor = np.array([resc[n].factor if n in resc else 1.0 for n in roles.states])
+
+    def theta_of(p):
+        y_hat = probe.algebraic(p.x, p.u, p.d)
+        cols = _scaled_cols([roles.states, roles.inputs, roles.disturbances, roles.outputs], [p.x, p.u, p.d, y_hat], setup.rescales)
+        return _theta(lib, cols)
+
+    def target_of(p):
+        return p.x_dot * factor
+
+    return theta_of, target_of
+
+
 def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """Output equations: per output, the λ of the sweep with the least validation RMSE.
 
@@ -161,13 +195,7 @@ def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) ->
     dependent = {r.target: r for r in setup.relations}
     fit_idx = [k for k, n in enumerate(roles.outputs) if n not in dependent]
     resc = {r.channel: r for r in setup.rescales}
-
-    def theta_of(p):
-        return _theta(lib, _scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales))
-
-    def target_of(p):
-        cols = _scaled_cols([roles.outputs], [p.y], setup.rescales)
-        return np.column_stack([cols[roles.outputs[k]] for k in fit_idx])
+    theta_of, target_of = output_regression(setup, [roles.outputs[k] for k in fit_idx])
 
     thresholds = setup.optimizer.thresholds
     fits = _sweep(_gram(train, theta_of, target_of), thresholds, setup)
@@ -192,17 +220,7 @@ def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) ->
 def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray, base: np.ndarray | None = None) -> list[SparseFit]:
     """State equations, one :class:`SparseFit` per threshold (``coef`` shape (n_x, n_terms)); with
     ``base`` (shape (n_terms, n_x)) as sparse corrections of those coefficients."""
-    roles, lib = setup.roles, setup.library
-    probe = _model(setup, np.zeros((len(lib), len(roles.states))), out_coef, {})
-
-    def theta_of(p):
-        y_hat = probe.algebraic(p.x, p.u, p.d)
-        cols = _scaled_cols([roles.states, roles.inputs, roles.disturbances, roles.outputs], [p.x, p.u, p.d, y_hat], setup.rescales)
-        return _theta(lib, cols)
-
-    resc = {r.channel: r for r in setup.rescales}
-    factor = np.array([resc[n].factor if n in resc else 1.0 for n in roles.states])
-    return _sweep(_gram(train, theta_of, lambda p: p.x_dot * factor), setup.optimizer.thresholds, setup, base)
+    return _sweep(_gram(train, *state_regression(setup, out_coef)), setup.optimizer.thresholds, setup, base)
 
 
 def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
