@@ -87,6 +87,9 @@ class SparseFit(SolveResult):
     history : list of ndarray, shape (n_targets, n_features) each
         STLSQ: the least-squares start and the coefficients after each iteration, in the
         units of ``coef`` (pysindy's ``history_``). Empty for LASSO.
+    constraints : list of ConstrainedRow or None
+        Per target, its refit under contraction constraints (None: an empty equation); empty
+        when the fit was not constrained (:mod:`tmscal.identify.stability`).
     """
 
     coef: np.ndarray
@@ -97,6 +100,7 @@ class SparseFit(SolveResult):
     n_samples: int
     max_condition: float = float("nan")
     history: list = field(default_factory=list, repr=False)
+    constraints: list = field(default_factory=list, repr=False)
 
     @property
     def n_active(self) -> int:
@@ -117,6 +121,7 @@ class SparseFit(SolveResult):
             "n_active": self.n_active,
             # None when no system was solved (every term thresholded away): JSON has no NaN
             "max_condition": self.max_condition if np.isfinite(self.max_condition) else None,
+            **({"constraints": [c.to_dict() if c is not None else None for c in self.constraints]} if self.constraints else {}),
         }
 
 

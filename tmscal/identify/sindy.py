@@ -200,7 +200,7 @@ def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> SindyM
 
 
 def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale, base=None):
-    models, fits, out_thr = fit_models(setup, train, validation, base)
+    models, contraction, out_thr = fit_models(setup, train, validation, base)
     thresholds = recipe.optimizer.thresholds
     where = "" if group is None else f" [{group}]"
     probe = _sample(train, STABILITY_TRAIN_CASES, recipe.seed)
@@ -225,6 +225,10 @@ def _sweep_group(setup, group, train, validation, recipe, executor, progress, sc
         cases = [Case(p.t, p.x, p.u, p.d, p.name) for p in _sample(train, REFINE_MAX_CASES, recipe.seed)]
         (info, refined), = executor.map(_refine_job, [(best.model, cases, spec, recipe.seed)], progress, f"refine{where}")
     best.refine = info
+    if refined is not None and contraction is not None:
+        coef, rows = contraction.project(refined.coef)
+        refined = refined._replace(coef=coef, active=coef != 0)
+        info["constraints"] = [r.to_dict() if r is not None else None for r in rows]
     if refined is not None:
         options.append(_option(group, best.threshold, "refined", refined, E.free_run_batch((refined, validation)),
                                validation, setup, scale, info, n_train=_divergences(refined, probe)))
@@ -340,7 +344,7 @@ def _setup(recipe: SindyRecipe, ds, roles, train, relations) -> FitSetup:
         roles=roles, units=units, library=library, output_library=output_library,
         rescales=rescales_for(recipe.scaling, roles, units, train), optimizer=recipe.optimizer,
         normalize_columns=recipe.scaling.normalize_columns, normalize_targets=recipe.scaling.normalize_targets,
-        relations=relations if recipe.structure.use_relations else [],
+        relations=relations if recipe.structure.use_relations else [], stability=recipe.stability,
     )
 
 

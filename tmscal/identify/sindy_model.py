@@ -317,9 +317,30 @@ class SindyModel(SignalNames):
                 Xdot[:, j] /= r.factor
         return Xdot
 
-    def _expressions(self, x, u, d, theta=None):
-        """CasADi ``(xdot, y)`` from symbols ``x, u, d``; ``theta`` (SX/MX) replaces the active
-        state coefficients when given."""
+    def term_jacobian(self, X, U=None, D=None) -> np.ndarray:
+        """``∂θ_k/∂x_j`` of the state library at each sample, outputs substituted by their
+        equations, scaled so that ``∂ẋ_i/∂x_j = Σ_k coef[k, i]·J[n, k, j] / factor_i``
+        (``factor_i`` the rescale of state ``i``, 1 without one).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, n_x)
+        U : array_like, shape (n, n_u)
+        D : array_like, shape (n, n_d)
+
+        Returns
+        -------
+        ndarray, shape (n, n_terms, n_x)
+        """
+        X, U, D = self._check_rows(X, U, D)
+        x, u, d = (ca.SX.sym(k, a.shape[1]) for k, a in (("x", X), ("u", U), ("d", D)))
+        theta_x, _ = self._terms_expr(x, u, d)
+        fn = ca.Function("term_jacobian", [x, u, d], [ca.jacobian(theta_x, x)]).map(X.shape[0])
+        J = np.asarray(fn(X.T, U.T, D.T))  # (n_terms, n * n_x), sample-major blocks
+        return J.reshape(len(self.terms), X.shape[0], len(self.states)).transpose(1, 0, 2)
+
+    def _terms_expr(self, x, u, d):
+        """CasADi state-library column ``θ(x, u, d)`` and the output expressions ``y``."""
         col = {s.name: x[k] for k, s in enumerate(self.states)}
         col.update({s.name: u[k] for k, s in enumerate(self.inputs)})
         col.update({s.name: d[k] for k, s in enumerate(self.disturbances)})
@@ -333,8 +354,12 @@ class SindyModel(SignalNames):
                 yk = (yk - r.offset) / r.factor if r is not None else yk
                 y.append(yk)
                 col[name] = yk
-        scaled = self._scaled(col)
-        theta_x = self.terms.casadi(scaled)
+        return self.terms.casadi(self._scaled(col)), y
+
+    def _expressions(self, x, u, d, theta=None):
+        """CasADi ``(xdot, y)`` from symbols ``x, u, d``; ``theta`` (SX/MX) replaces the active
+        state coefficients when given."""
+        theta_x, y = self._terms_expr(x, u, d)
         xdot, k0 = [], 0
         for j, name in enumerate(self.state_names):
             mask = self.active[:, j]

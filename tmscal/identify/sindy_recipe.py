@@ -13,6 +13,7 @@ Sections (all optional except what the dataset cannot supply)::
     [optimizer]       "stlsq" with a λ sweep (thresholds), or "lasso"
     [split]           by "case" (stratified 60/20/20) or "time" (leading part to fit)
     [refine]          simulation-error refinement on training segments
+    [stability]       contraction constraints on the state equations (opt-in)
     [models]          "global", "per_configuration" or both (chosen on validation)
     [structure]       fixed linear relations among outputs, correlation, state reduction
     [[compare]]       variants of this recipe (``--set``-style overrides) fitted on the same split
@@ -121,6 +122,21 @@ class InputLagsSpec(Section):
         return sorted(set(float(t) for t in v))
 
 
+class StabilitySpec(Section):
+    contraction: bool = Field(
+        default=False,
+        description="refit each state equation on its sparse support so that the Jacobian's row log norm "
+                    "J_ii + sum_j (s_j/s_i)|J_ij| stays <= margin at sampled training points (tmscal.identify.stability)",
+    )
+    margin: float = Field(default=0.0, description="largest row log norm allowed (1/s); 0: non-expansive")
+    weights: Literal["equal", "std"] = Field(
+        default="equal",
+        description="s_i of the norm: 'equal' (states in one unit, such as temperatures) or each state's training std",
+    )
+    points: int = Field(default=4000, ge=1, description="training samples the constraints are imposed at")
+    max_rounds: int = Field(default=60, ge=1, description="cutting-plane rounds per state equation")
+
+
 class SplitSpec(Section):
     by: Literal["case", "time"] = "case"
     fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
@@ -200,6 +216,7 @@ class SindyRecipe(Recipe):
     split: SplitSpec = Field(default_factory=SplitSpec)
     refine: RefineSpec = Field(default_factory=RefineSpec)
     input_lags: InputLagsSpec = Field(default_factory=InputLagsSpec)
+    stability: StabilitySpec = Field(default_factory=StabilitySpec)
     models: ModelsSpec = Field(default_factory=ModelsSpec)
     structure: StructureSpec = Field(default_factory=StructureSpec)
     compare: list[CompareSpec] = Field(default_factory=list)

@@ -20,6 +20,8 @@ def document(res: SindyResult) -> Document:
     _summary(doc, res, h)
     _sets(doc, res)
     _selection(doc, res)
+    if res.recipe.stability.contraction:
+        _stability(doc, res)
     _trajectories(doc, res)
     _equations(doc, res)
     _structure(doc, res)
@@ -126,6 +128,27 @@ def _selection(doc, res):
     s.tables.append(Table("Active terms per state and λ (sparse fits)", ["group", "threshold", *res.roles.states], [
         [_g(o.group), o.threshold, *[int(o.model.active[:, j].sum()) for j in range(len(res.roles.states))]]
         for o in res.sweep if o.stage == "sparse"], note=f"thresholds swept: {thr}"))
+
+
+def _stability(doc, res):
+    st = res.recipe.stability
+    s = doc.section(
+        "Contraction constraints",
+        f"Each state equation is refitted on its sparse support so that its row of the Jacobian's log norm, "
+        f"ρᵢ = Jᵢᵢ + Σⱼ (sⱼ/sᵢ)|Jᵢⱼ| with {st.weights} weights, stays ≤ {st.margin:g} 1/s at {st.points} training samples "
+        "(and those where a channel is at its extreme); refined models are projected back onto the constraints. "
+        "A model that keeps ρᵢ ≤ 0 does not amplify an error of its state; for degree-2 polynomial libraries "
+        "the bound holds on the convex hull of the points.",
+    )
+    rows = []
+    for o in res.sweep:
+        cons = (o.refine or {}).get("constraints") if o.stage == "refined" else o.model.meta.get("optimizer", {}).get("constraints")
+        if o.stage == "per-state λ" or not cons:
+            continue
+        cells = [f"{c['max_violation_before'] + st.margin:.3g} → {c['max_violation'] + st.margin:.3g}" if c else "" for c in cons]
+        rows.append([_g(o.group), _lam(o.lam), o.stage, *cells, sum(c["n_cuts"] for c in cons if c),
+                     ", ".join(sorted({c["status"] for c in cons if c}))])
+    s.tables.append(Table("Largest ρᵢ [1/s] before → after the constraints", ["group", "threshold", "fit", *res.roles.states, "cuts", "status"], rows))
 
 
 def _trajectories(doc, res):

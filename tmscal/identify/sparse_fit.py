@@ -18,6 +18,7 @@ from tmscal.identify import terms as T
 from tmscal.identify.gram import Gram, SparseFit, accumulate_gram, lasso_gram, stlsq_sweep
 from tmscal.identify.pieces import Piece, Roles
 from tmscal.identify.sindy_model import SindyModel
+from tmscal.identify.stability import constrain_row
 from tmscal.models.protocol import Signal
 from tmscal.signals.scaling import ChannelRescale
 
@@ -35,6 +36,7 @@ class FitSetup:
     normalize_columns: bool
     normalize_targets: bool
     relations: list  # LinearRelation among outputs: dependent outputs are reconstructed
+    stability: object = None  # StabilitySpec: contraction constraints on the state equations
 
 
 def build_library(spec, variables: list[str], default_vars: list[str]) -> T.Library:
@@ -217,10 +219,89 @@ def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) ->
     return coef, coef != 0, chosen
 
 
-def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray, base: np.ndarray | None = None) -> list[SparseFit]:
+def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray, base: np.ndarray | None = None
+               ) -> tuple[list[SparseFit], "Contraction | None"]:
     """State equations, one :class:`SparseFit` per threshold (``coef`` shape (n_x, n_terms)); with
-    ``base`` (shape (n_terms, n_x)) as sparse corrections of those coefficients."""
-    return _sweep(_gram(train, *state_regression(setup, out_coef)), setup.optimizer.thresholds, setup, base)
+    ``base`` (shape (n_terms, n_x)) as sparse corrections of those coefficients.
+
+    With ``setup.stability.contraction`` each equation is refitted on its support under the
+    contraction constraints (``fit.constraints``: one row result per state), and the
+    :class:`Contraction` is returned to hold later models (refined ones) to them too; else None.
+    """
+    gram = _gram(train, *state_regression(setup, out_coef))
+    fits = _sweep(gram, setup.optimizer.thresholds, setup, base)
+    spec = setup.stability
+    if spec is None or not spec.contraction or not train:
+        return fits, None
+    contraction = Contraction.build(setup, train, out_coef, gram)
+    for f in fits:
+        f.coef, f.constraints = contraction.refit(f.coef.T, base)
+        f.coef = f.coef.T
+        f.support = f.coef != 0
+    return fits, contraction
+
+
+@dataclass
+class Contraction:
+    """The contraction constraints (:mod:`tmscal.identify.stability`) of one training set's state
+    equations: its state-regression Gram, the term Jacobians at sampled points, the norm."""
+
+    setup: FitSetup
+    gram: Gram
+    D: np.ndarray  # (n_points, n_terms, n_x): ∂θ/∂x, see SindyModel.term_jacobian
+    scale: np.ndarray  # (n_x,): s_i of the norm
+
+    @classmethod
+    def build(cls, setup: FitSetup, train: list[Piece], out_coef: np.ndarray, gram: Gram) -> "Contraction":
+        """Points: evenly spaced training samples, and those where some channel is at its least or greatest."""
+        spec = setup.stability
+        X, U, Dd = (np.vstack([getattr(p, k) for p in train]) for k in ("x", "u", "d"))
+        Z = np.hstack([X, U, Dd])
+        idx = np.unique(np.r_[np.linspace(0, len(X) - 1, min(spec.points, len(X))).astype(int), Z.argmin(axis=0), Z.argmax(axis=0)])
+        probe = _model(setup, np.zeros((len(setup.library), len(setup.roles.states))), out_coef, {})
+        scale = X.std(axis=0) if spec.weights == "std" else np.ones(X.shape[1])
+        return cls(setup, gram, probe.term_jacobian(X[idx], U[idx], Dd[idx]), np.where(scale > 0, scale, 1.0))
+
+    def refit(self, coef: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, list]:
+        """Least squares on each equation's support under the constraints: a sparse fit's
+        ``coef`` (shape (n_terms, n_x)), or its correction of ``base`` (same shape) when given.
+
+        Returns the coefficients (same shape) and per state a ``ConstrainedRow`` (None for an
+        empty equation)."""
+        G, b = self.gram.G, self.gram.b
+        base = np.zeros_like(coef) if base is None else base
+        return self._solve(coef - base, base, lambda i, S: b[S, i] - G[S] @ base[:, i])
+
+    def project(self, coef: np.ndarray) -> tuple[np.ndarray, list]:
+        """The coefficients nearest ``coef`` (shape (n_terms, n_x)) in the Gram's metric (the
+        least change of the fitted derivatives on the training data) that meet the
+        constraints, each equation on its own support."""
+        G = self.gram.G
+        return self._solve(coef, np.zeros_like(coef), lambda i, S: G[np.ix_(S, S)] @ coef[S, i])
+
+    def _solve(self, free: np.ndarray, fixed: np.ndarray, rhs) -> tuple[np.ndarray, list]:
+        spec, G = self.setup.stability, self.gram.G
+        resc = {r.channel: r for r in self.setup.rescales}
+        # a term that is zero on every training sample (a valve this set never opens) cannot be
+        # refitted: it stays as it is, in the fixed part of the row
+        live = np.diag(G) > 0
+        fixed = fixed + np.where(live[:, None], 0.0, free)
+        free = np.where(live[:, None], free, 0.0)
+        out, rows = fixed + free, []
+        for i, name in enumerate(self.setup.roles.states):
+            S = np.flatnonzero(free[:, i])
+            if not len(S):
+                rows.append(None)
+                continue
+            Di = self.D / (resc[name].factor if name in resc else 1.0)
+            J0 = np.einsum("pkj,k->pj", Di, fixed[:, i]) if fixed[:, i].any() else None
+            norms = np.sqrt(np.diag(G)[S])
+            A = G[np.ix_(S, S)] / np.outer(norms, norms) + 1e-10 * np.eye(len(S))
+            row = constrain_row(A, rhs(i, S) / norms, free[S, i] * norms, Di[:, S, :] / norms[None, :, None], i,
+                                self.scale / self.scale[i], spec.margin, J0, max_rounds=spec.max_rounds)
+            out[S, i] = fixed[S, i] + row.coef / norms
+            rows.append(row)
+        return out, rows
 
 
 def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
@@ -234,24 +315,25 @@ def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
 
 
 def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece], base: np.ndarray | None = None
-               ) -> tuple[list[SindyModel], list[SparseFit], list[float]]:
+               ) -> tuple[list[SindyModel], "Contraction | None", list[float]]:
     """One model per threshold of the sweep, with the outputs fitted once; the state equations as
     sparse corrections of ``base`` (shape (n_terms, n_x)) when given.
 
     Returns
     -------
     models : list of SindyModel
-    fits : list of SparseFit
-        The state regressions, same order.
+        Each with its :class:`SparseFit` summary in ``meta["optimizer"]``.
+    contraction : Contraction or None
+        The constraints the state equations were fitted under (see :func:`fit_states`).
     output_thresholds : list of float
     """
     out_coef, _, chosen = fit_outputs(setup, train, validation)
-    fits = fit_states(setup, train, out_coef, base)
+    fits, contraction = fit_states(setup, train, out_coef, base)
     models = [
         _model(setup, f.coef.T, out_coef, {"threshold": t, "lambda": f.threshold, "optimizer": f.to_dict()})
         for t, f in zip(setup.optimizer.thresholds, fits)
     ]
-    return models, fits, chosen
+    return models, contraction, chosen
 
 
 def canonical_units(ds, roles: Roles) -> dict:
