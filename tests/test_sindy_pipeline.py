@@ -23,6 +23,7 @@ from tmscal.recipes import load_recipe
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 DAISY = RECIPES / "daisy-heating-sindy.toml"
 BEV = RECIPES / "bev-sindy.toml"
+POLY2 = RECIPES / "bev-sindy-poly2.toml"
 
 # TRUE_COEF's rows are pysindy's PolynomialLibrary(degree=2) terms over x0, x1, x2, here named
 # after the dataset's channels x1, x2, x3
@@ -174,8 +175,8 @@ def test_small_bev_run_does_not_diverge_and_tracks_temperatures(bev):
     h = headline(bev)
     assert h["model_selected"] == "global"
     assert h["n_diverged_validation"] == 0 and h["n_diverged_test"] == 0
-    # measured 0.584 K mean, 0.987 K worst, 0.97 % flow SMAPE (seed 0, shipped dataset, no refinement;
-    # 1.78 % before the inputs were lagged by their actuators)
+    # measured 0.577 K mean, 0.973 K worst, 0.97 % flow SMAPE (seed 0, shipped dataset, no refinement,
+    # contraction constraints; 0.584 / 0.987 K without them; 1.78 % flows before the inputs were lagged)
     assert h["mean_test_sim_rmse_temperature"] < 1.0
     assert h["max_test_sim_rmse_temperature"] < 2.0
     assert h["mean_test_sim_smape_flow"] < 1.3
@@ -192,3 +193,12 @@ def test_no_case_is_in_two_sets(bev):
     for s, v in names.items():
         assert bev.sets[s].names == v
     assert all(p.n == 1801 for v in bev.pieces.values() for p in v)
+
+
+@pytest.mark.slow
+def test_poly2_recipe_passes_its_gate_on_the_shipped_dataset(empty_store):
+    # measured: 0 / 0 divergences, 0.356 K mean and 0.984 K worst test temperature RMSE (4.5 min on 2 cores)
+    recipe = load_recipe(POLY2, "identify", overrides=["compare=[]", "evaluate.datasets=[]"])
+    h = headline(identify(recipe, store_dir=empty_store))
+    assert h["n_diverged_validation"] == 0 and h["n_diverged_test"] == 0
+    assert h["mean_test_sim_rmse_temperature"] <= 0.5
