@@ -235,9 +235,8 @@ def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray, base: 
         return fits, None
     contraction = Contraction.build(setup, train, out_coef, gram)
     for f in fits:
-        f.coef, f.constraints = contraction.refit(f.coef.T, base)
-        f.coef = f.coef.T
-        f.support = f.coef != 0
+        coef, f.constraints = contraction.refit(f.coef.T, base)
+        f.coef, f.support = coef.T, coef.T != 0
     return fits, contraction
 
 
@@ -293,11 +292,12 @@ class Contraction:
             if not len(S):
                 rows.append(None)
                 continue
-            Di = self.D / (resc[name].factor if name in resc else 1.0)
-            J0 = np.einsum("pkj,k->pj", Di, fixed[:, i]) if fixed[:, i].any() else None
+            factor = resc[name].factor if name in resc else 1.0
+            F = np.flatnonzero(fixed[:, i])
+            J0 = np.einsum("pkj,k->pj", self.D[:, F, :], fixed[F, i]) / factor if len(F) else None
             norms = np.sqrt(np.diag(G)[S])
             A = G[np.ix_(S, S)] / np.outer(norms, norms) + 1e-10 * np.eye(len(S))
-            row = constrain_row(A, rhs(i, S) / norms, free[S, i] * norms, Di[:, S, :] / norms[None, :, None], i,
+            row = constrain_row(A, rhs(i, S) / norms, free[S, i] * norms, self.D[:, S, :] / (factor * norms[None, :, None]), i,
                                 self.scale / self.scale[i], spec.margin, J0, max_rounds=spec.max_rounds)
             out[S, i] = fixed[S, i] + row.coef / norms
             rows.append(row)

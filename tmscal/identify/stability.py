@@ -168,28 +168,24 @@ def constrain_row(A: np.ndarray, g: np.ndarray, coef: np.ndarray, D: np.ndarray,
     t0 = time.perf_counter()
     J0 = np.zeros((D.shape[0], D.shape[2])) if J0 is None else J0
 
-    def jac(xi):
-        return J0 + np.einsum("pkj,k->pj", D, xi)
+    def evaluate(xi):
+        """The row at every point, its ``ρᵢ − margin`` and the largest of those."""
+        J = J0 + np.einsum("pkj,k->pj", D, xi)
+        rho = row_log_norm(J, i, ratio) - margin
+        return J, rho, float(rho.max()) if rho.size else 0.0
 
-    def violation(xi):
-        rho = row_log_norm(jac(xi), i, ratio) - margin
-        return rho, float(rho.max()) if rho.size else 0.0
-
-    rho, before = violation(coef)
+    J, rho, before = evaluate(coef)
     if before <= tol:
         return ConstrainedRow(success=True, status="feasible", iterations=0, wall_s=time.perf_counter() - t0,
                               message="no point violates the constraint", coef=coef.copy(), n_cuts=0,
                               max_violation_before=before, max_violation=before)
-    w = ratio.astype(float).copy()
-    w[i] = 1.0
     cuts: list[np.ndarray] = []
     bounds: list[float] = []
     xi, best, best_v = coef, coef, before
     for k in range(1, max_rounds + 1):
         worst = np.argsort(rho)[::-1][:CUTS_PER_ROUND]
-        J = jac(xi)
         for p in worst[rho[worst] > tol]:
-            sw = np.where(J[p] >= 0, 1.0, -1.0) * w
+            sw = np.where(J[p] >= 0, 1.0, -1.0) * ratio  # the cut's weights: signs of the row, Jᵢᵢ's +1
             sw[i] = 1.0
             cuts.append(D[p] @ sw)
             bounds.append(margin - float(J0[p] @ sw))
@@ -200,7 +196,7 @@ def constrain_row(A: np.ndarray, g: np.ndarray, coef: np.ndarray, D: np.ndarray,
                                   message="no coefficients on this support satisfy the constraints", coef=coef.copy(),
                                   n_cuts=len(cuts), max_violation_before=before, max_violation=before)
         xi = new
-        rho, v = violation(xi)
+        J, rho, v = evaluate(xi)
         if v < best_v:
             best, best_v = xi, v
         if v <= tol:
