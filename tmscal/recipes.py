@@ -18,7 +18,7 @@ import math
 import operator
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -74,12 +74,21 @@ def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
 
 @dataclass
 class RunContext:
-    """What a runner gets besides its recipe: progress bars, the executor, the run's artifacts folder, the dataset store."""
+    """What a runner gets besides its recipe: progress bars, the executor, the run's artifacts
+    folder, the dataset store, and the run's warnings (:meth:`warn`)."""
 
     progress: Any = None
     executor: Any = None
     artifacts: Path | None = None
     store: Path | None = None
+    warnings: list = field(default_factory=list)
+
+    def warn(self, code: str, message: str, *, degrades: bool = True) -> None:
+        """Record a :class:`~tmscal.runs.RunWarning`: listed in ``summary.json`` and at the top of
+        the report; with ``degrades=True`` the run's status becomes ``degraded`` (exit 4)."""
+        from tmscal.runs import RunWarning
+
+        self.warnings.append(RunWarning(code, message, degrades))
 
 
 def runner(kind: str):

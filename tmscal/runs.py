@@ -28,7 +28,33 @@ from tmscal.data.atomic import write_json
 from tmscal.document import Document
 
 KEY_PACKAGES = ("numpy", "scipy", "pandas", "pyarrow", "pysindy", "scikit-learn", "casadi", "matplotlib", "pydantic")
-STATUSES = ("ok", "acceptance_failed", "error")
+STATUSES = ("ok", "acceptance_failed", "degraded", "error")
+"""``degraded``: the run finished, but something it was asked for failed, was skipped or was
+replaced by a fallback (a :class:`RunWarning` with ``degrades=True``); see ``warnings``."""
+
+
+@dataclass(frozen=True)
+class RunWarning:
+    """Something a run met that the user must know of.
+
+    Attributes
+    ----------
+    code : str
+        A stable machine-readable name (``selected_model_diverged``, ``refinement_failed``, ...).
+    message : str
+        One line for the user: what happened, where, and what it means for the result.
+    degrades : bool
+        True when it changes what the user gets (a diverged model, a failed or skipped step, a
+        fallback): the run's status is then ``degraded`` instead of ``ok``.
+    """
+
+    code: str
+    message: str
+    degrades: bool = True
+
+    def to_dict(self) -> dict:
+        return {"code": self.code, "message": self.message, "degrades": self.degrades}
+
 
 
 def package_versions() -> dict[str, str]:
@@ -90,6 +116,7 @@ class Run:
     metrics: dict = field(default_factory=dict)
     document: Document | None = None
     extra: dict = field(default_factory=dict)
+    warnings: list[RunWarning] = field(default_factory=list)
 
     @property
     def artifacts(self) -> Path:
@@ -109,6 +136,8 @@ class Run:
                 "command_line": shlex.join(["tmscal", *sys.argv[1:]]) if sys.argv else "tmscal",
                 "status": status,
                 "message": message,
+                "warnings": [w.to_dict() for w in self.warnings],
+                "n_warnings": len(self.warnings),
                 "metrics": self.metrics,
                 **self.extra,
             }
@@ -119,7 +148,7 @@ class Run:
 
         Parameters
         ----------
-        status : {"ok", "acceptance_failed", "error"}
+        status : {"ok", "acceptance_failed", "degraded", "error"}
         render : callable(run_dir) or None
             Writes ``index.html`` from the run's files (the CLI passes the report renderer).
 

@@ -78,14 +78,32 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
     with recording(run, quiet), Executor(jobs, scheduler) as executor:
-        ctx = RunContext(progress(quiet), executor, run.artifacts, store)
+        ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
         metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
         run.metrics, run.document, run.dataset = metrics, document, dataset_info
         verdicts = check_acceptance(recipe, metrics)
     run.extra["acceptance"] = verdicts
     failed = [v for v in verdicts if not v["passed"]]
-    status = "acceptance_failed" if failed else "ok"
-    finish(run, status, "; ".join(f"{v['metric']} = {v['value']} fails {v['rule']}" for v in failed), quiet)
+    status, message = outcome(run.warnings, failed)
+    finish(run, status, message, quiet)
+    for w in run.warnings:
+        console.print(f"[yellow]warning[/yellow] ({escape(w.code)}): {escape(w.message)}")
     for v in failed:
-        console.print(f"[red]acceptance failed[/red]: {v['metric']} = {v['value']} (needs {v['rule']})")
-    return 1 if failed else 0
+        console.print(f"[red]acceptance failed[/red]: {escape(v['metric'])} = {v['value']} (needs {escape(v['rule'])})")
+    return EXIT_OF_STATUS[status]
+
+
+EXIT_OF_STATUS = {"ok": 0, "acceptance_failed": 1, "degraded": 4}
+"""Exit codes of a run that finished (errors map to theirs in :mod:`tmscal.cli.main`)."""
+
+
+def outcome(warnings, failed_verdicts) -> tuple[str, str]:
+    """A finished run's status and message: ``degraded`` when a warning degrades the result (it
+    outranks failed acceptance, since the figures themselves are in doubt), then
+    ``acceptance_failed``, else ``ok``."""
+    degrading = [w for w in warnings if w.degrades]
+    parts = [f"{w.code}: {w.message}" for w in degrading]
+    parts += [f"{v['metric']} = {v['value']} fails {v['rule']}" for v in failed_verdicts]
+    if degrading:
+        return "degraded", "; ".join(parts)
+    return ("acceptance_failed" if failed_verdicts else "ok"), "; ".join(parts)

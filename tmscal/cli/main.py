@@ -2,7 +2,8 @@
 
 Exit codes: 0 ok; 1 ran, but the recipe's acceptance thresholds were not met; 2 usage, config
 or data error (message on stderr, no traceback unless ``--debug``); 3 solver or numerical
-failure; 130 interrupted.
+failure; 4 ran, but degraded (a warning that changes the result: see ``warnings`` in
+summary.json); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import typer
 from tmscal import __version__
 from tmscal.errors import TmscalError
 
-EXIT_OK, EXIT_ACCEPTANCE, EXIT_USAGE, EXIT_SOLVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_ACCEPTANCE, EXIT_USAGE, EXIT_SOLVER, EXIT_DEGRADED, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 app = typer.Typer(
     name="tmscal",

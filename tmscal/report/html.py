@@ -25,7 +25,7 @@ from tmscal.errors import ArtifactError, NotFoundError
 from tmscal.report.figures import figure_svg
 from tmscal.report.format import MISSING, flatten, format_duration, format_number, format_timestamp, format_value
 
-_STATUS_LABELS = {"ok": "ok", "acceptance_failed": "acceptance failed", "error": "error"}
+_STATUS_LABELS = {"ok": "ok", "acceptance_failed": "acceptance failed", "degraded": "degraded", "error": "error"}
 
 _env = jinja2.Environment(
     loader=jinja2.PackageLoader("tmscal.report", "templates"),
@@ -99,6 +99,7 @@ def render_document(summary: dict, document: Document | None = None, files: list
         "status_label": _status_label(status),
         "status_class": _status_class(status),
         "message": summary.get("message") or "",
+        "warnings": _warnings(summary),
         "meta": _meta(summary),
         "metrics": [_metric(k, v) for k, v in flatten(summary.get("metrics") or {})],
         "acceptance": acceptance,
@@ -143,8 +144,10 @@ def render_index(out_path: str | Path, runs: list[dict], title: str = "tmscal qu
     counted = [s for s in statuses if s != "skipped"]
     if all(s == "ok" for s in counted):
         overall = "ok"
-    elif any(s not in ("ok", "acceptance_failed") for s in counted):
+    elif any(s not in ("ok", "acceptance_failed", "degraded") for s in counted):
         overall = "error"
+    elif "degraded" in counted:
+        overall = "degraded"
     else:
         overall = "acceptance_failed"
     tally = [f"{len(runs)} run{'s' if len(runs) != 1 else ''}"]
@@ -176,6 +179,17 @@ def _index_row(run: dict, page_dir: Path) -> dict:
         "wall": format_duration(run.get("wall_s")),
         "note": run.get("note") or "",
     }
+
+
+def _warnings(summary: dict) -> list[dict]:
+    """The run's warnings as ``{code, message, degrades}`` (malformed entries shown as text)."""
+    out = []
+    for w in summary.get("warnings") or []:
+        if isinstance(w, dict):
+            out.append({"code": str(w.get("code", "")), "message": str(w.get("message", "")), "degrades": bool(w.get("degrades", True))})
+        else:
+            out.append({"code": "", "message": str(w), "degrades": True})
+    return out
 
 
 def _status_label(status: str) -> str:
