@@ -1,0 +1,256 @@
+"""The feedforward map stored as a support-vector classifier (Vermillion et al., eqs. 36-39).
+
+Conditions whose optimal heater setting is off (S0) or fully on (S1) train an RBF support-vector
+classifier ``f(d0) = Σ_i w_i exp(-|s(d0) - s(d_i)|² / σ²) + b`` (37, 38), with ``s`` the input
+scaling; the heater law (39) then maps ``f`` to a heater command::
+
+    u_ht = 0                                  f < f_lb
+    u_ht = u_max                              f > f_ub
+    u_ht = u_max (f - f_lb) / (f_ub - f_lb)   otherwise (class S2)
+
+with ``f_lb``, ``f_ub`` minimising the misclassified training points of all three classes. The
+fast input (bypass ratio) is then trimmed to the setpoint by the model.
+
+:class:`RBFClassifier` is a scikit-learn estimator (it passes ``check_estimator`` as a binary
+classifier) that fits with :class:`sklearn.svm.SVC` and keeps only plain numbers: it saves to
+JSON and evaluates its decision function itself, so a reloaded map predicts exactly what was
+fitted, without pickle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.svm import SVC
+from sklearn.utils.multiclass import type_of_target
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from tmscal.calibrate.fitness import CLASS_BETWEEN, CLASS_NAMES, CLASS_OFF, CLASS_ON
+from tmscal.errors import ArtifactError, DataError
+
+SCHEMA = "tmscal.svm-feedforward"
+
+
+class RBFClassifier(ClassifierMixin, BaseEstimator):
+    """Binary RBF support-vector classifier with a JSON-able fitted state.
+
+    Parameters
+    ----------
+    C : float
+        Soft-margin penalty of :class:`sklearn.svm.SVC`.
+    sigma : float or None
+        Kernel width in scaled units, ``K = exp(-|a - b|² / σ²)`` (37); None: ``σ² = n_features``
+        (scikit-learn's ``gamma="scale"`` on standardised inputs).
+    tol : float
+        SVC's stopping tolerance.
+
+    Attributes
+    ----------
+    classes_ : ndarray, shape (2,)
+    offset_, scale_ : ndarray, shape (n_features,)
+        Standardisation ``s(x) = (x - offset_) / scale_``.
+    support_vectors_ : ndarray, shape (n_sv, n_features)
+        In scaled units.
+    dual_coef_ : ndarray, shape (n_sv,)
+        The weights ``w_i`` (their sign is the class: positive for ``classes_[1]``).
+    intercept_ : float
+    sigma_ : float
+    n_features_in_ : int
+    """
+
+    def __init__(self, C=1.0, sigma=None, tol=1e-6):
+        self.C = C
+        self.sigma = sigma
+        self.tol = tol
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.classifier_tags.multi_class = False
+        return tags
+
+    def fit(self, X, y):
+        X, y = validate_data(self, X, y)
+        kind = type_of_target(y, input_name="y", raise_unknown=True)
+        if kind != "binary":
+            raise ValueError(f"Only binary classification is supported. The type of the target is {kind}.")
+        self.classes_ = np.unique(y)
+        if len(self.classes_) != 2:
+            raise ValueError(f"Only binary classification is supported; y has {len(self.classes_)} class(es)")
+        self.offset_ = X.mean(axis=0)
+        scale = X.std(axis=0)
+        self.scale_ = np.where(scale > 0, scale, 1.0)
+        Xs = (X - self.offset_) / self.scale_
+        self.sigma_ = float(self.sigma) if self.sigma is not None else float(np.sqrt(X.shape[1]))
+        svc = SVC(C=self.C, kernel="rbf", gamma=1.0 / self.sigma_**2, tol=self.tol).fit(Xs, y)
+        self.support_vectors_ = np.asarray(svc.support_vectors_, dtype=float)
+        self.dual_coef_ = np.asarray(svc.dual_coef_, dtype=float).reshape(-1)
+        self.intercept_ = float(svc.intercept_[0])
+        return self
+
+    def decision_function(self, X) -> np.ndarray:
+        """``f(x)`` (38) plus the bias, shape (n_samples,); positive means ``classes_[1]``."""
+        check_is_fitted(self, "support_vectors_")
+        X = validate_data(self, X, reset=False)
+        Xs = (X - self.offset_) / self.scale_
+        d2 = (Xs**2).sum(axis=1)[:, None] - 2.0 * Xs @ self.support_vectors_.T + (self.support_vectors_**2).sum(axis=1)[None, :]
+        return np.exp(-np.maximum(d2, 0.0) / self.sigma_**2) @ self.dual_coef_ + self.intercept_
+
+    def predict(self, X) -> np.ndarray:
+        check_is_fitted(self, "support_vectors_")
+        return self.classes_[(self.decision_function(X) > 0).astype(int)]
+
+    @property
+    def n_support_(self) -> int:
+        return len(self.dual_coef_)
+
+    def to_dict(self) -> dict:
+        """The fitted parameters as plain JSON types."""
+        check_is_fitted(self, "support_vectors_")
+        return {
+            "C": float(self.C), "sigma": self.sigma_, "tol": float(self.tol), "classes": self.classes_.tolist(),
+            "offset": self.offset_.tolist(), "scale": self.scale_.tolist(),
+            "support_vectors": self.support_vectors_.tolist(), "dual_coef": self.dual_coef_.tolist(),
+            "intercept": self.intercept_,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RBFClassifier":
+        try:
+            clf = cls(C=d["C"], sigma=d["sigma"], tol=d["tol"])
+            clf.classes_ = np.asarray(d["classes"])
+            clf.offset_ = np.asarray(d["offset"], dtype=float)
+            clf.scale_ = np.asarray(d["scale"], dtype=float)
+            clf.support_vectors_ = np.asarray(d["support_vectors"], dtype=float).reshape(len(d["dual_coef"]), -1)
+            clf.dual_coef_ = np.asarray(d["dual_coef"], dtype=float)
+            clf.intercept_ = float(d["intercept"])
+            clf.sigma_ = float(d["sigma"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArtifactError(f"RBF classifier parameters: {exc!r}") from None
+        clf.n_features_in_ = clf.offset_.shape[0]
+        if clf.support_vectors_.shape[1] != clf.n_features_in_ or clf.scale_.shape != clf.offset_.shape:
+            raise ArtifactError(
+                f"RBF classifier parameters: support vectors of {clf.support_vectors_.shape[1]} features, "
+                f"scaling of {clf.n_features_in_}"
+            )
+        return clf
+
+    def stored_values(self) -> int:
+        """Scalars the classifier needs online: per support vector its coordinates and weight,
+        the kernel width, the bias and the input scaling (offset and scale per feature)."""
+        n_sv, n_f = self.support_vectors_.shape
+        return n_sv * (n_f + 1) + 1 + 1 + 2 * n_f
+
+
+@dataclass(frozen=True)
+class HeaterLaw:
+    """Eq. (39): heater command from the classifier output ``f``."""
+
+    f_lb: float
+    f_ub: float
+    u_min: float
+    u_max: float
+
+    def command(self, f) -> np.ndarray:
+        f = np.asarray(f, dtype=float)
+        frac = np.clip((f - self.f_lb) / (self.f_ub - self.f_lb), 0.0, 1.0) if self.f_ub > self.f_lb else (f > self.f_ub) * 1.0
+        return self.u_min + (self.u_max - self.u_min) * frac
+
+    def classes(self, f) -> np.ndarray:
+        """The class of the command: S0 below ``f_lb``, S1 above ``f_ub``, S2 between."""
+        f = np.asarray(f, dtype=float)
+        return np.where(f < self.f_lb, CLASS_OFF, np.where(f > self.f_ub, CLASS_ON, CLASS_BETWEEN))
+
+
+def fit_thresholds(f, classes) -> tuple[float, float, int]:
+    """``(f_lb, f_ub, n_misclassified)`` minimising the training points the law (39) puts in the
+    wrong class: S0 at ``f >= f_lb``, S1 at ``f <= f_ub``, S2 outside ``[f_lb, f_ub]``.
+
+    Thresholds are midpoints between consecutive sorted ``f`` (or one unit beyond the ends);
+    among equal counts the pair nearest the middle of the tied range is taken.
+
+    Parameters
+    ----------
+    f : array_like, shape (n,)
+    classes : array_like of int, shape (n,)
+    """
+    f = np.asarray(f, dtype=float)
+    c = np.asarray(classes, dtype=int)
+    order = np.argsort(f, kind="stable")
+    fs, cs = f[order], c[order]
+    n = len(fs)
+    cuts = np.r_[fs[0] - 1.0, 0.5 * (fs[1:] + fs[:-1]), fs[-1] + 1.0] if n else np.array([-1.0, 1.0])
+    # position i: the cut below point i (points < i are under it)
+    below = {k: np.r_[0, np.cumsum(cs == k)] for k in (CLASS_OFF, CLASS_ON, CLASS_BETWEEN)}
+    tot = {k: below[k][-1] for k in below}
+    i = np.arange(n + 1)[:, None]
+    j = np.arange(n + 1)[None, :]
+    errors = (tot[CLASS_OFF] - below[CLASS_OFF][i]) + below[CLASS_ON][j] + below[CLASS_BETWEEN][i] + (
+        tot[CLASS_BETWEEN] - below[CLASS_BETWEEN][j])
+    errors = np.where(j >= i, errors, np.iinfo(np.int64).max)
+    best = errors.min()
+    ii, jj = np.nonzero(errors == best)
+    k = len(ii) // 2
+    return float(cuts[ii[k]]), float(cuts[jj[k]]), int(best)
+
+
+@dataclass
+class SVMFeedforward:
+    """The stored feedforward: classifier, heater law and the names of its features."""
+
+    features: list[str]
+    classifier: RBFClassifier
+    law: HeaterLaw
+
+    @classmethod
+    def fit(cls, X, classes, features, u_range, C=1.0, sigma=None) -> "SVMFeedforward":
+        """Train on conditions ``X`` (n, n_features) with optimal classes (S0/S1/S2 as 0/1/2)."""
+        X = np.asarray(X, dtype=float)
+        classes = np.asarray(classes, dtype=int)
+        two = classes != CLASS_BETWEEN
+        counts = {CLASS_NAMES[k]: int(np.sum(classes == k)) for k in CLASS_NAMES}
+        if np.sum(classes == CLASS_OFF) < 2 or np.sum(classes == CLASS_ON) < 2:
+            raise DataError(
+                f"the SVM feedforward needs training conditions where the heater is optimally off (S0) and on (S1); "
+                f"got {counts}: widen the condition ranges"
+            )
+        clf = RBFClassifier(C=C, sigma=sigma).fit(X[two], classes[two])
+        f_lb, f_ub, _ = fit_thresholds(clf.decision_function(X), classes)
+        return cls(list(features), clf, HeaterLaw(f_lb, f_ub, float(u_range[0]), float(u_range[1])))
+
+    def decision(self, X) -> np.ndarray:
+        return self.classifier.decision_function(np.atleast_2d(np.asarray(X, dtype=float)))
+
+    def heater(self, X) -> np.ndarray:
+        """Heater command per condition, shape (n,)."""
+        return self.law.command(self.decision(X))
+
+    def classes(self, X) -> np.ndarray:
+        """Class of the command per condition (S0/S1/S2 as 0/1/2), shape (n,)."""
+        return self.law.classes(self.decision(X))
+
+    def stored_values(self) -> dict[str, int]:
+        """Table III's count: the classifier's scalars plus ``f_lb`` and ``f_ub``."""
+        clf = self.classifier
+        n_sv, n_f = clf.support_vectors_.shape
+        parts = {"support_vectors": n_sv * n_f, "weights": n_sv, "sigma": 1, "bias": 1, "scaling": 2 * n_f, "thresholds": 2}
+        return {**parts, "total": sum(parts.values())}
+
+    def to_dict(self) -> dict:
+        return {"schema": SCHEMA, "features": list(self.features), "classifier": self.classifier.to_dict(),
+                "law": {"f_lb": self.law.f_lb, "f_ub": self.law.f_ub, "u_min": self.law.u_min, "u_max": self.law.u_max}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SVMFeedforward":
+        if d.get("schema") != SCHEMA:
+            raise ArtifactError(f"feedforward: schema {d.get('schema')!r}, expected {SCHEMA!r}")
+        try:
+            law = HeaterLaw(float(d["law"]["f_lb"]), float(d["law"]["f_ub"]), float(d["law"]["u_min"]), float(d["law"]["u_max"]))
+            features = [str(f) for f in d["features"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArtifactError(f"feedforward: {exc!r}") from None
+        clf = RBFClassifier.from_dict(d["classifier"])
+        if len(features) != clf.n_features_in_:
+            raise ArtifactError(f"feedforward: {len(features)} feature names for a classifier of {clf.n_features_in_} features")
+        return cls(features, clf, law)
