@@ -83,7 +83,7 @@ def test_fitness_values_edge_cases():
 
 def test_trim_reports_sides_and_bisects():
     m = two_lag_loop()
-    trim = Trim(m, ["y"], ["valve"], [VALVE])
+    trim = Trim(m, "y", "valve", VALVE)
     ok = trim.solve([0.5, 1.0], [10.0], [50.0], [0.0, 0.0])
     assert ok.status == "ok" and ok.u[0] == pytest.approx((50 - 10 - 20) / 40, abs=1e-10)
     high = trim.solve([0.5, 1.0], [10.0], [100.0], [0.0, 0.0])

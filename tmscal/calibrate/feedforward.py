@@ -28,7 +28,7 @@ from sklearn.utils.multiclass import type_of_target
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from tmscal.calibrate.fitness import CLASS_BETWEEN, CLASS_NAMES, CLASS_OFF, CLASS_ON
-from tmscal.errors import ArtifactError, DataError
+from tmscal.errors import ArtifactError, ConfigError, DataError
 
 SCHEMA = "tmscal.svm-feedforward"
 
@@ -254,3 +254,77 @@ class SVMFeedforward:
         if len(features) != clf.n_features_in_:
             raise ArtifactError(f"feedforward: {len(features)} feature names for a classifier of {clf.n_features_in_} features")
         return cls(features, clf, law)
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One input of the feedforward map, from the disturbances ``d`` and the setpoint.
+
+    ``kind``: ``"disturbance"`` (``d[i]``), ``"setpoint"``, or ``"bilinear"``
+    (``c[0] + c[1] d[i] + c[2] d[j] + c[3] d[i] d[j]``: a heat-rejection law (13) in speed and
+    load, or a flow proportional to speed).
+    """
+
+    name: str
+    kind: str
+    i: int = -1
+    j: int = -1
+    c: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    def value(self, d, setpoint) -> float:
+        if self.kind == "disturbance":
+            return float(d[self.i])
+        if self.kind == "setpoint":
+            return float(setpoint)
+        if self.kind == "bilinear":
+            a, b = float(d[self.i]), float(d[self.j])
+            return self.c[0] + self.c[1] * a + self.c[2] * b + self.c[3] * a * b
+        raise ConfigError(f"feature {self.name!r}: unknown kind {self.kind!r}")
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "i": self.i, "j": self.j, "c": list(self.c)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Feature":
+        try:
+            return cls(str(d["name"]), str(d["kind"]), int(d["i"]), int(d["j"]), tuple(float(v) for v in d["c"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArtifactError(f"feedforward feature: {exc!r}") from None
+
+
+@dataclass(frozen=True)
+class FeatureMap:
+    """The feedforward's inputs, in order: ``FeatureMap(features)(d, setpoint) -> (1, n)``."""
+
+    features: tuple[Feature, ...]
+
+    @property
+    def names(self) -> list[str]:
+        return [f.name for f in self.features]
+
+    def __call__(self, d, setpoint) -> np.ndarray:
+        return np.array([[f.value(d, setpoint) for f in self.features]])
+
+    def many(self, D, setpoints) -> np.ndarray:
+        """Features of many conditions: ``D`` (n, n_d), ``setpoints`` (n,) -> (n, n_features)."""
+        return np.array([[f.value(d, s) for f in self.features] for d, s in zip(D, setpoints)])
+
+    @classmethod
+    def of(cls, disturbance_names, names) -> "FeatureMap":
+        """Plain features: each name a disturbance or ``"setpoint"``."""
+        out = []
+        for n in names:
+            if n == "setpoint":
+                out.append(Feature(n, "setpoint"))
+            elif n in disturbance_names:
+                out.append(Feature(n, "disturbance", list(disturbance_names).index(n)))
+            else:
+                raise ConfigError(f"feedforward feature {n!r} is neither 'setpoint' nor a disturbance ({list(disturbance_names)})")
+        return cls(tuple(out))
+
+    def to_dict(self) -> list:
+        return [f.to_dict() for f in self.features]
+
+    @classmethod
+    def from_dict(cls, d) -> "FeatureMap":
+        return cls(tuple(Feature.from_dict(f) for f in d))

@@ -19,7 +19,7 @@ give the weighted integrals ``I(δy) = ∫_0^T w(t) δy(t) dt``, ``w(t) = exp(-t
     F   = F_r · F_d^η                               (28)
 
 The candidate of largest ``F`` is the optimal setting. "Raises" is decided by the sign of the
-steady-state gain at the candidate (the method assumes no gain reversal). Everything here works on
+weighted gain at the candidate (:func:`_weighted_gains`; the method assumes no gain reversal). Everything here works on
 any :class:`~tmscal.models.protocol.Model`; :func:`fitness_grid` spreads conditions over a
 :class:`~tmscal.parallel.Executor`.
 """
@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from tmscal.calibrate.trim import Trim
+from tmscal.calibrate.trim import SplitChannel, Trim
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached
 from tmscal.models.linearise import linearise
@@ -42,17 +42,26 @@ from tmscal.models.simulate import choose_substeps, step_function
 from tmscal.progress import Progress
 
 CLASS_OFF, CLASS_ON, CLASS_BETWEEN = 0, 1, 2
+MAX_RESPONSE = 1e3
+"""A response moving the output further than this from its steady state has diverged (counted)."""
 CLASS_NAMES = {CLASS_OFF: "S0", CLASS_ON: "S1", CLASS_BETWEEN: "S2"}
 
 
 @dataclass(frozen=True)
 class HeldLoop:
-    """Another loop of the same model, trimmed to its setpoint alongside (held there, §III)."""
+    """Another loop of the same model, held at its setpoint by its valve and heater in split range
+    (§III: one loop designed at a time, the other's outlet at its setpoint; see
+    :class:`~tmscal.calibrate.trim.SplitChannel`)."""
 
     output: str
-    input: str
+    valve: str
+    heater: str
     setpoint: float
-    bounds: tuple[float, float] | None = None
+    valve_limits: tuple[float, float] = (0.05, 0.95)
+    heater_limits: tuple[float, float] = (0.0, 4.5)
+
+    def channel(self) -> SplitChannel:
+        return SplitChannel(self.output, self.valve, self.heater, self.valve_limits, self.heater_limits)
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,11 @@ class LoopSpec:
         The disturbances that make an operating condition ``d0``.
     steps : tuple of float
         Step magnitude of each condition disturbance for ``d+``/``d-`` (0: not stepped).
+    directions : tuple of int, optional
+        Per condition disturbance, +1 if increasing it raises the output, -1 if it lowers it,
+        0 to decide at each candidate from the sign of its weighted gain. Fixed directions keep
+        the fitness continuous over the candidates where a disturbance's effect changes sign
+        (a speed step raises the heat and the flows: its net effect can be near zero).
     held : tuple of HeldLoop
         Other loops trimmed to their setpoints with their own inputs.
     """
@@ -87,6 +101,7 @@ class LoopSpec:
     steps: tuple[float, ...]
     slow_levels: int = 10
     held: tuple[HeldLoop, ...] = ()
+    directions: tuple[int, ...] | None = None
 
     def levels(self) -> np.ndarray:
         """The slow input's candidate levels, shape (slow_levels,)."""
@@ -143,7 +158,7 @@ class FitnessProblem:
         m, lp = self.model, self.loop
         names = [lp.output] + [h.output for h in lp.held]
         missing = [n for n in names if n not in m.output_names]
-        missing += [n for n in [lp.fast, lp.slow] + [h.input for h in lp.held] if n not in m.input_names]
+        missing += [n for n in [lp.fast, lp.slow] + [v for h in lp.held for v in (h.valve, h.heater)] if n not in m.input_names]
         missing += [n for n in lp.condition if n not in m.disturbance_names]
         if missing:
             raise ConfigError(
@@ -152,6 +167,8 @@ class FitnessProblem:
             )
         if len(lp.steps) != len(lp.condition):
             raise ConfigError(f"loop: {len(lp.steps)} disturbance steps for {len(lp.condition)} condition disturbances")
+        if lp.directions is not None and (len(lp.directions) != len(lp.condition) or any(v not in (-1, 0, 1) for v in lp.directions)):
+            raise ConfigError(f"loop: directions {lp.directions} must give -1, 0 or +1 for each of {list(lp.condition)}")
         lo, hi = m.bounds("inputs")
         self.u_default = np.where(np.isfinite(lo), lo, 0.0) if self.u_default is None else np.asarray(self.u_default, float)
         self.d_default = np.zeros(m.nd) if self.d_default is None else np.asarray(self.d_default, float)
@@ -165,13 +182,7 @@ class FitnessProblem:
 
     def trim(self) -> Trim:
         lp = self.loop
-        return Trim(
-            self.model,
-            [lp.output] + [h.output for h in lp.held],
-            [lp.fast] + [h.input for h in lp.held],
-            [lp.fast_limits] + [h.bounds or tuple(float(v[self.model.input_names.index(h.input)]) for v in self.model.bounds("inputs"))
-                                for h in lp.held],
-        )
+        return Trim(self.model, lp.output, lp.fast, lp.fast_limits, [h.channel() for h in lp.held])
 
     def disturbances(self, values) -> np.ndarray:
         """The full disturbance vector (n_d,) of a condition's ``values`` (n_condition,)."""
@@ -287,14 +298,17 @@ def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: 
     return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), int(i_y)), model, build)
 
 
-def _dc_gains(model: Model, x, u, d, i_y: int) -> tuple[np.ndarray, np.ndarray]:
-    """Steady-state gains of output ``i_y`` to every input and disturbance at ``(x, u, d)``."""
+def _weighted_gains(model: Model, x, u, d, i_y: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """``τ G(1/τ)``: the ``exp(-t/τ)``-weighted integral of output ``i_y``'s response to a unit step
+    in each input and disturbance, of the model linearised at ``(x, u, d)`` (the Laplace transform
+    of the step response at ``s = 1/τ``). Its sign says which way a step moves the output in the
+    transient the fitness weighs; near-zero gains then flip direction with negligible effect,
+    where the steady-state gain's sign can disagree with the transient (a speed step changes the
+    flows at once and the heat slowly)."""
     lin = linearise(model, x, u, d)
-    try:
-        Ainv_B = np.linalg.solve(lin.A, np.c_[lin.B, lin.Bd])
-    except np.linalg.LinAlgError:
-        Ainv_B = np.linalg.lstsq(lin.A, np.c_[lin.B, lin.Bd], rcond=None)[0]
-    G = np.c_[lin.D, lin.Dd][i_y] - lin.C[i_y] @ Ainv_B
+    s = 1.0 / tau
+    G = lin.C[i_y] @ np.linalg.solve(s * np.eye(model.nx) - lin.A, np.c_[lin.B, lin.Bd]) + np.c_[lin.D, lin.Dd][i_y]
+    G = tau * G
     return G[: model.nu], G[model.nu :]
 
 
@@ -323,19 +337,23 @@ def evaluate_condition(problem: FitnessProblem, values, setpoint: float, trim: T
     x_guess = problem.x_guess
     n_failed = 0
     guess_fast = 0.5 * (lp.fast_limits[0] + lp.fast_limits[1])
+    s_guess = None
     for k, level in enumerate(levels):
         u = problem.u_default.copy()
         u[problem.i_slow] = level
-        res = trim.solve(u, d0, targets, x_guess, u_guess=[guess_fast] + [u[m.input_names.index(h.input)] for h in lp.held])
+        res = trim.solve(u, d0, targets, x_guess, u_guess=guess_fast, s_guess=s_guess)
         if res.status == "failed":
             n_failed += 1
             continue
         sides.append(res.side)
+        if res.side == "below":  # too hot with this much heat: more heat is hotter still (monotonic)
+            sides += ["below"] * (K - 1 - k)
+            break
         if res.feasible:
             feasible[k] = True
             fast[k] = res.u[problem.i_fast]
             states[k], inputs[k] = res.x, res.u
-            x_guess, guess_fast = res.x, fast[k]
+            x_guess, guess_fast, s_guess = res.x, fast[k], res.s
 
     nan = np.full(K, np.nan)
     I = {key: nan.copy() for key in ("u+", "u-", "d+", "d-")}
@@ -369,13 +387,17 @@ def _integrals(problem: FitnessProblem, d0, states, inputs, feasible, I):
     for j, k in enumerate(ks):
         x, u = states[k], inputs[k]
         y_ss[j] = m.output(x, u, d0)[problem.i_y]
-        g_u, g_d = _dc_gains(m, x, u, d0, problem.i_y)
+        g_u, g_d = _weighted_gains(m, x, u, d0, problem.i_y, spec.tau)
         u_plus, u_minus = u.copy(), u.copy()
         for i, (lo, hi) in ((problem.i_fast, lp.fast_limits), (problem.i_slow, lp.slow_limits)):
             up = g_u[i] >= 0
             u_plus[i], u_minus[i] = (hi, lo) if up else (lo, hi)
         step = np.zeros(m.nd)
-        step[problem.i_cond] = np.sign(g_d[problem.i_cond]) * np.asarray(lp.steps, dtype=float)
+        sign = np.sign(g_d[problem.i_cond])
+        if lp.directions is not None:
+            fixed = np.asarray(lp.directions)
+            sign = np.where(fixed != 0, fixed, sign)
+        step[problem.i_cond] = sign * np.asarray(lp.steps, dtype=float)
         d_plus, d_minus = np.clip(d0 + step, d_lo, d_hi), np.clip(d0 - step, d_lo, d_hi)
         X0 += [x] * 4
         U += [u_plus, u_minus, u, u]
@@ -384,7 +406,8 @@ def _integrals(problem: FitnessProblem, d0, states, inputs, feasible, I):
     n_runs = 4 * K
     while len(X0) < n_runs:
         X0.append(X0[0]), U.append(U[0]), D.append(D[0])
-    lam = np.concatenate([np.linalg.eigvals(linearise(m, states[k], inputs[k], d0).A) for k in ks])
+    # sub-steps for the fastest of the runs: the actuators stepped to their limits change the flows
+    lam = np.concatenate([np.linalg.eigvals(linearise(m, X0[i], U[i], D[i]).A) for i in range(4 * len(ks))])
     substeps = choose_substeps(lam, spec.dt)
     fn = _response_function(m, spec.dt, substeps, spec.n_steps, n_runs, problem.i_y)
     Y = np.asarray(fn(np.array(X0).T, np.array(U).T, np.array(D).T, m.p))  # (n_steps + 1, n_runs)
@@ -392,7 +415,7 @@ def _integrals(problem: FitnessProblem, d0, states, inputs, feasible, I):
     n_failed = 0
     for j, k in enumerate(ks):
         y = Y[:, 4 * j : 4 * j + 4].T  # u+, u-, d+, d-
-        if not np.all(np.isfinite(y)):
+        if not np.all(np.isfinite(y)) or np.max(np.abs(y - y_ss[j])) > MAX_RESPONSE:
             n_failed += 1
             continue
         dy = np.stack([y[0] - y_ss[j], y_ss[j] - y[1], y[2] - y_ss[j], y_ss[j] - y[3]])

@@ -2,15 +2,25 @@
 
 Given the fixed inputs and the disturbances, :class:`Trim` solves ::
 
-    f(x, u, d; p) = 0,        h_j(x, u, d; p) = target_j      (j = 1 .. n_free)
+    f(x, u, d; p) = 0,        h_j(x, u, d; p) = target_j
 
-for the state ``x`` and the free inputs ``u_free`` (as many as targets) by damped Newton on
-``z = [x; u_free]`` with CasADi's Jacobian. This is the "setting -> steady state" solver of the
-fitness method: a candidate setting fixes the slow actuator, the fast one is trimmed so the
-output sits on its setpoint. A target the free inputs cannot reach inside their bounds is
-reported as infeasible with its side (``"above"``: the target is above what the bounded inputs
-reach, ``"below"``: under it), decided from the steady state at the bound, so a monotonic
-input-output map (the fitness method's first assumption) classifies it correctly.
+for the state ``x`` and one scalar per *channel*. The first channel is the primary one: a single
+input (the fast actuator of the loop being designed, the mixing valve's bypass ratio) held inside
+hard limits. Any further channel holds another loop's output (§III: the other loop held at its
+setpoint) with a split range over that loop's valve and heater, ``s`` in ``[-1, 1]``::
+
+    s <= 0: valve = v_hi + s (v_hi - v_lo), heater = h_lo       (cooling: the valve opens the exchanger)
+    s >  0: valve = v_hi,                   heater = h_lo + s (h_hi - h_lo)   (heating)
+
+and saturates softly: a held loop that cannot reach its target sits at the end of its range.
+
+This is the "setting -> steady state" solver of the fitness method: a candidate fixes the slow
+actuator, the primary channel is trimmed so the output sits on its setpoint. Damped Newton on
+``z = [x; s]`` (CasADi Jacobian) is tried first; when the primary input leaves its limits or
+Newton fails, the primary output is bracketed between the steady states at its two limits and
+the target bisected (the method's first assumption, a monotonic input-output map, makes that
+well defined). A target outside the bracket is ``infeasible``, with its side: ``"above"`` (the
+target is above what the primary input reaches) or ``"below"``.
 """
 
 from __future__ import annotations
@@ -20,6 +30,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy.optimize import brentq
 
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached, symbols
@@ -33,27 +44,53 @@ TOL_H = 1e-8
 """Convergence: max |h - target| (output units)."""
 
 
+@dataclass(frozen=True)
+class SplitChannel:
+    """Another loop held at its setpoint by its valve and heater in split range (see module)."""
+
+    output: str
+    valve: str
+    heater: str
+    valve_limits: tuple[float, float]
+    heater_limits: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class DirectChannel:
+    """Another loop held at its setpoint by one input over its range: ``s`` in ``[-1, 1]`` maps to
+    ``lo .. hi`` (soft, like :class:`SplitChannel`)."""
+
+    output: str
+    input: str
+    limits: tuple[float, float]
+
+
 @dataclass(kw_only=True)
 class TrimResult(SolveResult):
     """A trimmed steady state.
 
-    ``status``: ``"ok"`` (feasible, converged), ``"infeasible"`` (the free inputs would leave
-    their bounds; ``x`` and ``u`` are the steady state at the bound) or ``"failed"``.
+    ``status``: ``"ok"`` (feasible, converged), ``"infeasible"`` (the primary input would leave
+    its limits; ``x`` and ``u`` are the steady state at the limit) or ``"failed"``.
 
     Attributes
     ----------
     x : ndarray, shape (n_x,)
     u : ndarray, shape (n_u,)
-        All inputs, the free ones trimmed (or at the violated bound when infeasible).
+        All inputs, trimmed.
     y : ndarray, shape (n_y,)
     side : str
-        ``""`` when feasible, else ``"above"`` or ``"below"`` for the first target (see module).
+        ``""`` when feasible, else ``"above"`` or ``"below"`` (see module).
+    held_saturated : tuple of bool
+        Per held channel: whether it sits at the end of its range (its target not reached).
     """
 
     x: np.ndarray
     u: np.ndarray
     y: np.ndarray
     side: str = ""
+    held_saturated: tuple = ()
+    s: np.ndarray | None = None
+    """The held channels' split-range variables (a warm start for the next trim)."""
 
     @property
     def feasible(self) -> bool:
@@ -61,137 +98,183 @@ class TrimResult(SolveResult):
 
 
 class Trim:
-    """Steady states of ``model`` with ``free`` inputs holding ``targets`` outputs.
+    """Steady states of ``model`` with the primary input (and held loops) holding their outputs.
 
     Parameters
     ----------
     model : Model
-    targets : sequence of str
-        Output names held at target values.
-    free : sequence of str
-        Input names solved for, one per target (the first free input holds the first target).
-    bounds : sequence of (float, float), optional
-        Allowed range of each free input; default the model's input bounds.
+    output : str
+        The primary output.
+    input : str
+        The primary input, solved for.
+    limits : (float, float)
+        The primary input's hard limits.
+    held : sequence of SplitChannel or DirectChannel
+        Other loops held at their targets (soft).
     """
 
-    def __init__(self, model: Model, targets, free, bounds=None):
+    def __init__(self, model: Model, output: str, input: str, limits, held=()):
         self.model = model
-        self.targets = list(targets)
-        self.free = list(free)
-        if len(self.targets) != len(self.free) or not self.free:
-            raise ConfigError(f"trim needs one free input per target, got targets {self.targets} and free inputs {self.free}")
-        try:
-            self.i_y = [model.output_names.index(n) for n in self.targets]
-            self.i_u = [model.input_names.index(n) for n in self.free]
-        except ValueError as exc:
-            raise ConfigError(
-                f"trim of model {model.name!r}: {exc}; outputs {model.output_names}, inputs {model.input_names}"
-            ) from None
-        lo, hi = model.bounds("inputs")
-        b = bounds if bounds is not None else [(lo[i], hi[i]) for i in self.i_u]
-        self.lower = np.array([float(a) for a, _ in b])
-        self.upper = np.array([float(c) for _, c in b])
-        if np.any(~(self.lower < self.upper)):
-            raise ConfigError(f"trim bounds must have lower < upper, got {list(zip(self.lower, self.upper))}")
-        self._fn = _residual_function(model, tuple(self.i_y), tuple(self.i_u))
-        self._fx = _state_residual_function(model)
+        self.held = tuple(held)
+        on, inn = model.output_names, model.input_names
+        missing = [n for n in [output] + [h.output for h in self.held] if n not in on]
+        missing += [n for n in [input] + [v for h in self.held for v in _channel_inputs(h)] if n not in inn]
+        if missing:
+            raise ConfigError(f"trim of model {model.name!r}: {missing} are not among its outputs {on} or inputs {inn}")
+        self.i_y = [on.index(output)] + [on.index(h.output) for h in self.held]
+        self.i_u = inn.index(input)
+        self.lower, self.upper = float(limits[0]), float(limits[1])
+        if not self.lower < self.upper:
+            raise ConfigError(f"trim limits of {input!r} must have lower < upper, got {limits}")
+        split = tuple(_channel_code(h, inn) for h in self.held)
+        self._full = _residual_function(model, tuple(self.i_y), self.i_u, split, True)
+        self._held = _residual_function(model, tuple(self.i_y[1:]), self.i_u, split, False)
+        self._split = split
 
-    def solve(self, u, d, values, x_guess, u_guess=None) -> TrimResult:
-        """Trim at inputs ``u`` (n_u,) (free entries are the start guess unless ``u_guess``),
-        disturbances ``d`` (n_d,), target ``values`` (n_free,), from state guess ``x_guess`` (n_x,)."""
+    # -- public ------------------------------------------------------------------------------
+    def solve(self, u, d, values, x_guess, u_guess=None, s_guess=None) -> TrimResult:
+        """Trim at inputs ``u`` (n_u,), disturbances ``d`` (n_d,), targets ``values`` (1 + n_held,).
+
+        ``u_guess``: start of the primary input (default: its value in ``u``, clipped);
+        ``s_guess``: start of the held channels' split-range variables (default 0)."""
         t0 = time.perf_counter()
         m = self.model
         u = np.asarray(u, dtype=float).reshape(m.nu).copy()
         d = np.asarray(d, dtype=float).reshape(m.nd)
-        values = np.asarray(values, dtype=float).reshape(len(self.free))
+        values = np.asarray(values, dtype=float).reshape(1 + len(self.held))
         x = np.asarray(x_guess, dtype=float).reshape(m.nx).copy()
-        if u_guess is not None:
-            u[self.i_u] = u_guess
-        u[self.i_u] = np.clip(u[self.i_u], self.lower, self.upper)
-        z = np.r_[x, u[self.i_u]]
-        z, ok, it = _newton(lambda z: self._eval(z, u, d, values), z, m.nx, self.lower, self.upper)
-        x, uf = z[: m.nx], z[m.nx :]
-        inside = np.all(uf >= self.lower - 1e-12) & np.all(uf <= self.upper + 1e-12)
-        if ok and inside:
-            u[self.i_u] = np.clip(uf, self.lower, self.upper)
-            return self._result("ok", x, u, d, it, t0)
-        if ok:  # converged outside the bounds: infeasible, at the bound each free input passed
-            u[self.i_u] = np.clip(uf, self.lower, self.upper)
-            return self._at_bound(u, d, values, x, it, t0)
-        if len(self.free) == 1:  # Newton left the region where f is defined: bracket and bisect
-            return self._bisect(u, d, values, x, it, t0)
-        return self._result("failed", x, u, d, it, t0, f"Newton did not converge in {it} iterations")
-
-    def _at_bound(self, u, d, values, x, it, t0):
-        xb, ok, it_b = self.state(u, d, x)
-        if not ok:
-            return self._result("failed", xb, u, d, it + it_b, t0, "no steady state at the bound of the free inputs")
-        y = self.model.output(xb, u, d)[self.i_y[0]]
-        return self._result("infeasible", xb, u, d, it + it_b, t0, side="above" if values[0] > y else "below")
-
-    def _bisect(self, u, d, values, x, it, t0):
-        """One free input: steady outputs at both bounds, then bisection between them."""
-        m, j, i = self.model, self.i_u[0], self.i_y[0]
-        trial = u.copy()
-
-        def output_at(v, x_start):
-            trial[j] = v
-            xs, ok, n = self.state(trial, d, x_start)
-            return (m.output(xs, trial, d)[i] - values[0] if ok else np.nan), xs, n
-
-        g_lo, x_lo, n1 = output_at(self.lower[0], x)
-        g_hi, x_hi, n2 = output_at(self.upper[0], x)
-        it += n1 + n2
-        if not (np.isfinite(g_lo) and np.isfinite(g_hi)):
-            return self._result("failed", x, u, d, it, t0, "no steady state at a bound of the free input")
-        if np.sign(g_lo) == np.sign(g_hi) and g_lo != 0:
-            u[j] = self.lower[0] if abs(g_lo) < abs(g_hi) else self.upper[0]
-            return self._at_bound(u, d, values, x_lo if u[j] == self.lower[0] else x_hi, it, t0)
-        a, b, xa = self.lower[0], self.upper[0], x_lo
-        for _ in range(60):
-            mid = 0.5 * (a + b)
-            g, xm, n = output_at(mid, xa)
-            it += n
-            if not np.isfinite(g):
-                return self._result("failed", x, u, d, it, t0, "no steady state inside the bounds of the free input")
-            if np.sign(g) == np.sign(g_lo):
-                a, g_lo, xa = mid, g, xm
-            else:
-                b = mid
-            if abs(g) <= TOL_H or b - a <= 1e-13 * (self.upper[0] - self.lower[0]):
+        v0 = float(np.clip(u[self.i_u] if u_guess is None else u_guess, self.lower, self.upper))
+        s = np.zeros(len(self.held)) if s_guess is None else np.clip(np.asarray(s_guess, dtype=float), -1, 1)
+        active = np.ones(len(self.held), dtype=bool)
+        iterations = 0
+        # Newton on everything; held channels that run out of range are fixed at their end (active set)
+        for _ in range(len(self.held) + 1):
+            z, ok, it = self._newton_full(np.r_[x, v0, s], u, d, values, active)
+            iterations += it
+            xz, vz, sz = z[: m.nx], z[m.nx], z[m.nx + 1 :]
+            out = active & (np.abs(sz) > 1.0)
+            if ok and not out.any():
+                if self.lower <= vz <= self.upper:
+                    return self._result("ok", xz, self._inputs(u, vz, sz), d, iterations, t0, held=~active, s=sz)
                 break
-        u[j] = mid
-        return self._result("ok", xm, u, d, it, t0)
+            if not out.any():
+                break
+            s = np.where(out, np.sign(sz), sz)
+            active &= ~out
+            x, v0 = xz, float(np.clip(vz, self.lower, self.upper))
+        return self._bracket(u, d, values, x, s, active, iterations, t0)
 
-    def state(self, u, d, x_guess) -> tuple[np.ndarray, bool, int]:
-        """The steady state ``f(x, u, d) = 0`` at fixed inputs: ``(x, converged, iterations)``."""
+    def held_state(self, u, d, values, x_guess, s_guess=None):
+        """Steady state with the primary input fixed at its value in ``u`` and the held loops trimmed
+        (softly): ``(x, s, saturated, converged, iterations)``."""
         m = self.model
+        s = np.zeros(len(self.held)) if s_guess is None else np.clip(np.asarray(s_guess, dtype=float), -1, 1)
+        values = np.asarray(values, dtype=float).reshape(1 + len(self.held))
+        active = np.ones(len(self.held), dtype=bool)
+        x = np.asarray(x_guess, dtype=float).reshape(m.nx)
+        n_it = 0
+        for _ in range(len(self.held) + 1):
+            def ev(z, active=active.copy(), s=s.copy()):
+                ss = s.copy()
+                ss[active] = z[m.nx :]
+                R, J = self._held(z[: m.nx], u, d, m.p, values[1:], ss)
+                R, J = np.asarray(R).reshape(-1), np.asarray(J)
+                keep = np.r_[np.ones(m.nx, dtype=bool), active]
+                cols = np.r_[np.ones(m.nx, dtype=bool), active]
+                return R[keep], J[np.ix_(keep, cols)]
 
-        def ev(x):
-            f, J = self._fx(x, u, d, m.p)
-            return np.asarray(f).reshape(-1), np.asarray(J)
+            z, ok, it = _newton(ev, np.r_[x, s[active]], m.nx)
+            n_it += it
+            sz = s.copy()
+            sz[active] = z[m.nx :]
+            out = active & (np.abs(sz) > 1.0)
+            x = z[: m.nx]
+            if not out.any():
+                return x, sz, ~active, ok, n_it
+            s = np.where(out, np.sign(sz), sz)
+            active &= ~out
+        return x, s, ~active, False, n_it
 
-        x, ok, it = _newton(ev, np.asarray(x_guess, dtype=float).reshape(m.nx), m.nx, None, None)
-        return x, ok, it
+    # -- internals -----------------------------------------------------------------------------
+    def _inputs(self, u, v, s):
+        u = u.copy()
+        u[self.i_u] = v
+        for sj, code in zip(s, self._split):
+            for i, value in _channel_values(code, float(np.clip(sj, -1.0, 1.0)), min, max):
+                u[i] = value
+        return u
 
-    def _eval(self, z, u, d, values):
-        R, J = self._fn(z, u, d, self.model.p, values)
-        return np.asarray(R).reshape(-1), np.asarray(J)
+    def _newton_full(self, z, u, d, values, active):
+        m = self.model
+        keep = np.r_[np.ones(m.nx + 1, dtype=bool), np.ones(len(self.held), dtype=bool)]
+        keep[m.nx + 1 :] = active
+        s_fixed = z[m.nx + 1 :].copy()
 
-    def _result(self, status, x, u, d, it, t0, message="", side=""):
+        def ev(zr):
+            zz = np.r_[zr[: m.nx + 1], s_fixed]
+            zz[m.nx + 1 :][active] = zr[m.nx + 1 :]
+            R, J = self._full(zz, u, d, m.p, values)
+            R, J = np.asarray(R).reshape(-1), np.asarray(J)
+            return R[keep], J[np.ix_(keep, keep)]
+
+        zr, ok, it = _newton(ev, z[keep], m.nx, (self.lower, self.upper))
+        zz = np.r_[zr[: m.nx + 1], s_fixed]
+        zz[m.nx + 1 :][active] = zr[m.nx + 1 :]
+        return zz, ok, it
+
+    def _bracket(self, u, d, values, x, s, active, iterations, t0):
+        """Primary output at the primary input's two limits (held loops trimmed), then Brent."""
+        m, iy = self.model, self.i_y[0]
+        memo = {}
+        state = {"x": x, "s": s, "it": iterations}
+
+        def g(v):
+            uu = u.copy()
+            uu[self.i_u] = v
+            xs, ss, sat, ok, n = self.held_state(uu, d, values, state["x"], state["s"])
+            state["it"] += n
+            if not ok:
+                memo[v] = (np.nan, xs, ss, sat)
+                return np.nan
+            uu = self._inputs(uu, v, ss)
+            val = m.output(xs, uu, d)[iy] - values[0]
+            memo[v] = (val, xs, ss, sat)
+            state["x"], state["s"] = xs, ss
+            return val
+
+        g_lo, g_hi = g(self.lower), g(self.upper)
+        if not (np.isfinite(g_lo) and np.isfinite(g_hi)):
+            return self._result("failed", x, self._inputs(u, self.lower, s), d, state["it"], t0,
+                                "no steady state at a limit of the primary input")
+        if g_lo * g_hi > 0:
+            v = self.lower if abs(g_lo) < abs(g_hi) else self.upper
+            val, xs, ss, sat = memo[v]
+            return self._result("infeasible", xs, self._inputs(u, v, ss), d, state["it"], t0, side="above" if val < 0 else "below",
+                                held=sat, s=ss)
+        try:
+            v = brentq(lambda v: np.nan_to_num(g(v)), self.lower, self.upper, xtol=1e-13, rtol=4e-16, maxiter=100)
+        except (ValueError, RuntimeError) as exc:
+            return self._result("failed", x, self._inputs(u, self.lower, s), d, state["it"], t0, f"bisection failed: {exc}")
+        val, xs, ss, sat = memo.get(v) or (g(v), state["x"], state["s"], ())
+        if not np.isfinite(val):
+            return self._result("failed", xs, self._inputs(u, v, ss), d, state["it"], t0, "no steady state inside the limits")
+        return self._result("ok", xs, self._inputs(u, v, ss), d, state["it"], t0, held=sat, s=ss)
+
+    def _result(self, status, x, u, d, it, t0, message="", side="", held=(), s=None):
         y = self.model.output(x, u, d)
         return TrimResult(success=status == "ok", status=status, iterations=int(it), wall_s=time.perf_counter() - t0,
-                          message=message, x=x, u=u.copy(), y=y, side=side)
+                          message=message, x=x, u=u, y=y, side=side, held_saturated=tuple(bool(h) for h in held),
+                          s=None if s is None else np.asarray(s, dtype=float).copy())
 
 
-def _newton(evaluate, z, nx, lower, upper, max_iter=MAX_ITER):
+def _newton(evaluate, z, nx, limits=None, max_iter=MAX_ITER):
     """Damped Newton on ``R(z) = 0`` with backtracking on ``|R|``; a NaN residual halves the step.
 
-    ``lower``/``upper`` (bounds of ``z[nx:]``) are not enforced (the solution may lie outside:
-    infeasible), but a step is cut so it goes at most a little past them, keeping the iterate where
-    the model is usually defined."""
+    ``limits`` bound ``z[nx]`` loosely: a step is cut so it goes at most a little past them,
+    keeping the iterate where the model is usually defined (the solution may still lie outside)."""
     R, J = evaluate(z)
     norm = _norm(R)
+    pinned = 0
     for it in range(1, max_iter + 1):
         if _converged(R, z, nx):
             return z, True, it - 1
@@ -202,8 +285,11 @@ def _newton(evaluate, z, nx, lower, upper, max_iter=MAX_ITER):
         if not np.all(np.isfinite(step)):
             return z, False, it
         alpha = 1.0
-        if lower is not None and step.size > nx:
-            alpha = min(alpha, _fraction_to_margin(z[nx:], step[nx:], lower, upper))
+        if limits is not None:
+            alpha = _fraction_to_margin(z[nx], step[nx], *limits)
+            pinned = pinned + 1 if alpha < 1.0 else 0
+            if pinned > 3:  # the solution lies beyond the limits: leave it to the bracket
+                return z, False, it
         for _ in range(30):
             z_new = z + alpha * step
             R_new, J_new = evaluate(z_new)
@@ -218,16 +304,14 @@ def _newton(evaluate, z, nx, lower, upper, max_iter=MAX_ITER):
 
 
 def _fraction_to_margin(v, dv, lower, upper, margin=0.05):
-    """Largest alpha <= 1 with ``v + alpha dv`` inside the bounds widened by ``margin`` of their span."""
+    """Largest alpha <= 1 with ``v + alpha dv`` inside the limits widened by ``margin`` of their span."""
     span = upper - lower
     lo, hi = lower - margin * span, upper + margin * span
-    alpha = 1.0
-    for vi, di, a, b in zip(v, dv, lo, hi):
-        if di > 0 and vi + di > b:
-            alpha = min(alpha, max((b - vi) / di, 1e-3))
-        elif di < 0 and vi + di < a:
-            alpha = min(alpha, max((a - vi) / di, 1e-3))
-    return alpha
+    if dv > 0 and v + dv > hi:
+        return max((hi - v) / dv, 1e-3)
+    if dv < 0 and v + dv < lo:
+        return max((lo - v) / dv, 1e-3)
+    return 1.0
 
 
 def _norm(R) -> float:
@@ -243,32 +327,54 @@ def _converged(R, z, nx) -> bool:
     return ok_f and ok_h
 
 
-def _residual_function(model: Model, i_y: tuple, i_u: tuple) -> ca.Function:
-    """``(z, u, d, p, target) -> (R, dR/dz)`` with ``z = [x; u_free]``, ``R = [f; h_sel - target]``."""
+def _residual_function(model: Model, i_y: tuple, i_u: int, split: tuple, primary_free: bool) -> ca.Function:
+    """With the primary free: ``(z = [x; v; s], u, d, p, targets) -> (R, dR/dz)``,
+    ``R = [f; h_primary - t_0; h_held - t_held]``. Without: ``(x, u, d, p, t_held, s) ->
+    (R, dR/d[x; s])``, ``R = [f; h_held - t_held]`` with the primary input as given in ``u``."""
 
     def build():
         x, u, d, p = symbols(model)
         sym = type(x)
-        uf = sym.sym("uf", len(i_u))
-        target = sym.sym("target", len(i_y))
+        s = sym.sym("s", len(split))
+        v = sym.sym("v", 1)
         parts = [u[i] for i in range(model.nu)]
-        for k, i in enumerate(i_u):
-            parts[i] = uf[k]
-        u_full = ca.vertcat(*parts)
-        y = model.h(x, u_full, d, p)
-        R = ca.vertcat(model.f(x, u_full, d, p), ca.vertcat(*[y[i] for i in i_y]) - target)
-        z = ca.vertcat(x, uf)
-        return ca.Function(f"{model.name}_trim", [z, u, d, p, target], [R, ca.jacobian(R, z)])
+        if primary_free:
+            parts[i_u] = v
+        for k, code in enumerate(split):
+            for i, value in _channel_values(code, s[k], ca.fmin, ca.fmax):
+                parts[i] = value
+        uf = ca.vertcat(*parts)
+        y = model.h(x, uf, d, p)
+        target = sym.sym("target", len(i_y))
+        R = ca.vertcat(model.f(x, uf, d, p), *[y[i] - target[k] for k, i in enumerate(i_y)])
+        if primary_free:
+            z = ca.vertcat(x, v, s)
+            return ca.Function(f"{model.name}_trim", [z, u, d, p, target], [R, ca.jacobian(R, z)])
+        zs = ca.vertcat(x, s)
+        return ca.Function(f"{model.name}_trim_held", [x, u, d, p, target, s], [R, ca.jacobian(R, zs)])
 
-    return cached(("trim", i_y, i_u), model, build)
+    return cached(("trim", i_y, i_u, split, primary_free), model, build)
 
 
-def _state_residual_function(model: Model) -> ca.Function:
-    """``(x, u, d, p) -> (f, df/dx)``."""
+def _channel_inputs(h) -> tuple[str, ...]:
+    return (h.valve, h.heater) if isinstance(h, SplitChannel) else (h.input,)
 
-    def build():
-        x, u, d, p = symbols(model)
-        f = model.f(x, u, d, p)
-        return ca.Function(f"{model.name}_ss", [x, u, d, p], [f, ca.jacobian(f, x)])
 
-    return cached(("steady",), model, build)
+def _channel_code(h, input_names) -> tuple:
+    """A held channel as plain numbers (a cache key): ``("split", iv, ih, v_lo, v_hi, h_lo, h_hi)``
+    or ``("direct", i, lo, hi)``."""
+    if isinstance(h, SplitChannel):
+        return ("split", input_names.index(h.valve), input_names.index(h.heater), *map(float, h.valve_limits),
+                *map(float, h.heater_limits))
+    if isinstance(h, DirectChannel):
+        return ("direct", input_names.index(h.input), *map(float, h.limits))
+    raise ConfigError(f"a held channel must be a SplitChannel or DirectChannel, got {h!r}")
+
+
+def _channel_values(code, s, fmin, fmax):
+    """``(input index, value)`` pairs a held channel sets for its variable ``s``."""
+    if code[0] == "split":
+        _, iv, ih, vlo, vhi, hlo, hhi = code
+        return ((iv, vhi + fmin(s, 0) * (vhi - vlo)), (ih, hlo + fmax(s, 0) * (hhi - hlo)))
+    _, i, lo, hi = code
+    return ((i, lo + (s + 1) * 0.5 * (hi - lo)),)
