@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import least_squares
 
+from tmscal.identify import estimate as E
 from tmscal.identify import refine as R
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.terms import advection, inverse, joule, library, polynomial, ram_air, valve_advection
@@ -101,7 +102,7 @@ def cases(model: SindyModel, n_cases: int, seed: int, n: int = 1801):
         d = np.column_stack([np.full(n, rng.uniform(-15, 35)), v, held(-150, 250, 30), 0.2 * v + held(-5, 20, 30)])
         sim = simulate(plant, t, rng.uniform(5, 40, 8), u, d)
         assert sim.success, sim.message
-        out.append(R.Case(t, sim.x + rng.normal(scale=0.05, size=sim.x.shape), u, d, name=f"{seed}-{k}"))
+        out.append(E.Case(t, sim.x + rng.normal(scale=0.05, size=sim.x.shape), u, d, name=f"{seed}-{k}"))
     return out
 
 
@@ -140,11 +141,11 @@ def run_ours():
 
 def _segments_data(start, train):
     pm = start.to_model("p", parametric=True)
-    segs = R.sample_segments(train, L, N_SEGMENTS, seed=0)
-    scale = R._state_scale(train, None)
-    n_sub = R._substeps(pm, train, segs, 1.0)
-    fns = tuple(R._segment_function(pm, 1.0, n_sub, L, 1 / scale, jacobian=j) for j in (False, True))
-    return pm, R._Segments(fns, pm.nx, train, segs, L), n_sub, scale
+    segs = E.sample_segments(train, L, N_SEGMENTS, seed=0)
+    scale = E._scale(np.concatenate([c.x for c in train]), None, "bench")
+    n_sub = E._substeps(pm, train, segs, 1.0, pm.p)
+    fns = tuple(E._segment_function(pm, 1.0, n_sub, L, 1 / scale, jacobian=j) for j in (False, True))
+    return pm, E._Segments(fns, pm.nx, train, segs, L), n_sub, scale
 
 
 def run_fd():
@@ -165,7 +166,7 @@ def run_fd():
     wall = time.perf_counter() - t0
     after = R.check_stability(start.with_theta(theta0 + s * sol.x), test)
     return {
-        "wall_s": wall, "status": R.LEAST_SQUARES_STATUS[sol.status], "iterations": int(sol.njev or 0),
+        "wall_s": wall, "status": E.LEAST_SQUARES_STATUS[sol.status], "iterations": int(sol.njev or 0),
         "residual_evaluations": n_calls[0], "cost_after": float(np.mean((fun(sol.x) * root_n) ** 2)),
         "test_rmse_after": float(after.rmse.mean()), "rss_before_mb": base, "peak_rss_mb": peak_rss_mb(),
     }
@@ -176,8 +177,8 @@ def run_naive(n_seg: int):
     base = peak_rss_mb()
     t0 = time.perf_counter()
     pm = start.to_model("p", parametric=True)
-    segs = R.sample_segments(train, L, N_SEGMENTS, seed=0)[:n_seg]
-    step = step_function(pm, 1.0, R._substeps(pm, train, segs, 1.0))
+    segs = E.sample_segments(train, L, N_SEGMENTS, seed=0)[:n_seg]
+    step = step_function(pm, 1.0, E._substeps(pm, train, segs, 1.0, pm.p))
     th = ca.SX.sym("th", len(pm.params))
     r = []
     for c, k in segs:

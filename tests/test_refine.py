@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from tmscal.errors import ConfigError
-from tmscal.identify.refine import Case, check_stability, jacobian_bytes, refine, sample_segments
+from tmscal.identify.estimate import Case, jacobian_bytes, sample_segments
+from tmscal.identify.refine import check_stability, refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.terms import advection, library, polynomial, ram_air
 from tmscal.models.protocol import Signal

@@ -24,7 +24,8 @@ from tmscal.identify import evaluate as E
 from tmscal.identify import structure as S
 from tmscal.identify.input_lags import apply_lags, choose_lags
 from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles, whole_cases
-from tmscal.identify.refine import Case, refine
+from tmscal.identify.estimate import Case
+from tmscal.identify.refine import refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.identify.sparse_fit import FitSetup, build_library, canonical_units, fit_models, is_flow, is_temperature, rescales_for
