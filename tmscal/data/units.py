@@ -36,6 +36,7 @@ CANONICAL = {
     "voltage": "V",
     "current": "A",
     "time": "s",
+    "heat_flux": "W/m2",
     "dimensionless": "1",
 }
 
@@ -67,6 +68,12 @@ UNITS: dict[str, Unit] = {
         Unit("s", "time", 1.0),
         Unit("min", "time", 60.0),
         Unit("h", "time", 3600.0),
+        Unit("W/m2", "heat_flux", 1.0),  # heat flux and irradiance
+        Unit("W/m^2", "heat_flux", 1.0),
+        Unit("W/m²", "heat_flux", 1.0),
+        Unit("kW/m2", "heat_flux", 1000.0),
+        Unit("kW/m^2", "heat_flux", 1000.0),
+        Unit("kW/m²", "heat_flux", 1000.0),
         Unit("%", "dimensionless", 0.01),
         Unit("1", "dimensionless", 1.0),
         Unit("-", "dimensionless", 1.0),
