@@ -75,13 +75,15 @@ def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
 @dataclass
 class RunContext:
     """What a runner gets besides its recipe: progress bars, the executor, the run's artifacts
-    folder, the dataset store, and the run's warnings (:meth:`warn`)."""
+    folder, the dataset store, the run's warnings (:meth:`warn`), and the reports root
+    (``--out``), under which ``[model] run = "STEM"`` finds ``<out_root>/STEM/latest``."""
 
     progress: Any = None
     executor: Any = None
     artifacts: Path | None = None
     store: Path | None = None
     warnings: list = field(default_factory=list)
+    out_root: Path = Path("reports")
 
     def warn(self, code: str, message: str, *, degrades: bool = True) -> None:
         """Record a :class:`~tmscal.runs.RunWarning`: listed in ``summary.json`` and at the top of

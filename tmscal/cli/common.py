@@ -78,7 +78,7 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
     with recording(run, quiet), Executor(jobs, scheduler) as executor:
-        ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
+        ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings, Path(out))
         metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
         run.metrics, run.document, run.dataset = metrics, document, dataset_info
         verdicts = check_acceptance(recipe, metrics)

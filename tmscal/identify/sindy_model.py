@@ -510,11 +510,21 @@ def _sum_text(c: np.ndarray, mask: np.ndarray, names: list[str], precision: int)
     return " ".join([first] + [f"{s} {b}" for s, b in parts[1:]])
 
 
-def _build_from_record(record: ModelRecord) -> Model:
+def model_from_record(record: ModelRecord) -> Model:
     """The ``load_model`` builder of kind ``"sindy"``."""
     model = SindyModel.from_payload(record.build["sindy"], record.arrays, where=f"model {record.name!r}")
     return model.to_model(record.name, parametric=bool(record.build.get("parametric", False)),
                           commands=bool(record.build.get("commands", False)))
 
 
-register_model_kind(MODEL_KIND, _build_from_record)
+def model_from_artifact(path, *, commands: bool | None = None) -> Model:
+    """The protocol :class:`Model` of a ``tmscal.sindy-model`` artifact (what the SINDy runner
+    saves), named by the file's stem; ``commands`` as in :meth:`SindyModel.to_model` (None: False)."""
+    from tmscal.models.protocol import valid_name
+
+    path = Path(path)
+    return SindyModel.load(path).to_model(valid_name(path.stem if path.suffix == ".json" else path.name),
+                                          commands=bool(commands))
+
+
+register_model_kind(MODEL_KIND, model_from_record)

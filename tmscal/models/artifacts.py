@@ -21,6 +21,7 @@ CasADi functions through the builder registered with :func:`register_model_kind`
 from __future__ import annotations
 
 import hashlib
+import importlib
 import io
 import json
 import math
@@ -366,10 +367,43 @@ class ModelRecord:
 
 _MODEL_KINDS: dict[str, Callable[[ModelRecord], Model]] = {}
 
+MODEL_KINDS = {"sindy": "tmscal.identify.sindy_model:model_from_record"}
+"""Builders of the shipped model kinds, ``kind -> "module:function"``, imported on first use, so
+:func:`load_model` rebuilds any of them in a fresh process without a prior import."""
+
+MODEL_SCHEMAS = {"tmscal.sindy-model": "tmscal.identify.sindy_model:model_from_artifact"}
+"""Artifacts that store a model's equations in their own schema, ``schema -> "module:function"``;
+the function takes ``(path, *, commands)`` and returns the :class:`Model`."""
+
 
 def register_model_kind(kind: str, build: Callable[[ModelRecord], Model]) -> None:
     """Register the builder that turns a :class:`ModelRecord` of ``kind`` back into a Model."""
     _MODEL_KINDS[kind] = build
+
+
+def _lazy(target: str) -> Callable:
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def _model_builder(kind: str):
+    """The builder of ``kind``: registered, else imported from :data:`MODEL_KINDS`, else None."""
+    if kind not in _MODEL_KINDS and kind in MODEL_KINDS:
+        _MODEL_KINDS[kind] = _lazy(MODEL_KINDS[kind])
+    return _MODEL_KINDS.get(kind)
+
+
+def artifact_schema(path) -> str | None:
+    """The ``schema`` an artifact file declares, or None when it is not a JSON object with one."""
+    path = _json_path(path)
+    if not path.is_file():
+        raise NotFoundError(f"artifact {path} does not exist")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+        return None
+    schema = doc.get("schema") if isinstance(doc, dict) else None
+    return schema if isinstance(schema, str) else None
 
 
 def save_model(path, model: Model, kind: str, build: dict | None = None, arrays: Mapping[str, np.ndarray] | None = None) -> Path:
@@ -399,24 +433,46 @@ def save_model(path, model: Model, kind: str, build: dict | None = None, arrays:
     return save_artifact(path, MODEL_SPEC, payload, {"p": model.p, **arrays})
 
 
-def load_model(path) -> Model:
-    """Rebuild a Model from a ``tmscal.model`` artifact through its kind's registered builder.
+def load_model(path, *, commands: bool | None = None) -> Model:
+    """Rebuild a Model from a model artifact, in any process, without a prior import.
 
-    The rebuilt model must declare the stored signals (names, units, bounds) and takes the stored ``p``.
+    A ``tmscal.model`` artifact is rebuilt through its kind's builder (registered, or the shipped
+    ones of :data:`MODEL_KINDS`); an artifact of a schema in :data:`MODEL_SCHEMAS` (the SINDy
+    runner's ``tmscal.sindy-model``) through that schema's loader. The rebuilt model must declare
+    the stored signals (names, units, bounds) and takes the stored ``p``.
+
+    Parameters
+    ----------
+    path : str or Path
+    commands : bool, optional
+        For models fitted on lagged actuator positions: True takes the commands as inputs and
+        carries each actuator lag as a state, False the positions. None: as the artifact holds
+        it (a ``tmscal.model`` as saved; a SINDy model's own artifact as fitted, on positions).
+        A ``tmscal.model`` saved in one form cannot be loaded in the other.
     """
+    schema = artifact_schema(path)
+    if schema in MODEL_SCHEMAS:
+        return _lazy(MODEL_SCHEMAS[schema])(path, commands=commands)
     art = load_artifact(path, MODEL_SPEC)
     pl = art.payload
     kind = pl["kind"]
-    if kind not in _MODEL_KINDS:
-        known = ", ".join(sorted(_MODEL_KINDS)) or "none registered"
+    build = _model_builder(kind)
+    if build is None:
+        known = ", ".join(sorted({*_MODEL_KINDS, *MODEL_KINDS})) or "none registered"
         raise ArtifactError(f"{art.path}: key 'kind' is {kind!r}, not a registered model kind ({known})")
+    saved = pl["build"].get("commands")
+    if commands is not None and bool(commands) != bool(saved):
+        raise ArtifactError(
+            f"{art.path}: this model was saved with commands={bool(saved)}; it loads only as saved "
+            f"(asked for commands={bool(commands)})"
+        )
     groups = {g: tuple(_signal_from_json(s, f"{g}[{i}]", art.path) for i, s in enumerate(pl[g])) for g in _SIGNAL_GROUPS}
     record = ModelRecord(
         name=pl["name"], kind=kind, p=art.arrays["p"].astype(float), build=pl["build"], meta=pl["meta"],
         arrays={k: v for k, v in art.arrays.items() if k != "p"}, **groups,
     )
     try:
-        model = _MODEL_KINDS[kind](record)
+        model = build(record)
     except (ValueError, KeyError, IndexError) as exc:
         raise ArtifactError(f"{art.path}: the {kind!r} builder could not rebuild the model ({exc})") from None
     for group in _SIGNAL_GROUPS:

@@ -9,6 +9,7 @@ CasADi functions. Simulation, linearisation, MPC and NMPC all use these two func
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -37,6 +38,13 @@ def signals(names, units=None, lower=None, upper=None) -> tuple[Signal, ...]:
     lower = lower if lower is not None else [-math.inf] * n
     upper = upper if upper is not None else [math.inf] * n
     return tuple(Signal(a, b, float(c), float(d)) for a, b, c, d in zip(names, units, lower, upper))
+
+
+def valid_name(text: str) -> str:
+    """``text`` as a name CasADi accepts for a Function (and so for a model): letters, digits and
+    single underscores, starting with a letter (``bev-sindy:heat_pumping`` -> ``bev_sindy_heat_pumping``)."""
+    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", text)).strip("_")
+    return name if name[:1].isalpha() else f"m_{name}"
 
 
 class SignalNames:
