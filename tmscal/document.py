@@ -166,51 +166,151 @@ class Document:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Document":
-        """Read a document saved by :meth:`save`."""
+        """Read a document saved by :meth:`save`, checked key by key.
+
+        Raises
+        ------
+        ArtifactError
+            ``report.json`` or ``figures.npz`` unreadable, or a key missing or of the wrong
+            type, or a figure naming an array that is not there, naming the file and the key.
+        """
         directory = Path(directory)
+        file = directory / "report.json"
         try:
-            doc = json.loads((directory / "report.json").read_text())
-            arrays = dict(np.load(directory / "figures.npz"))
+            doc = json.loads(file.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
-            raise ArtifactError(f"{directory}: cannot read the report document ({exc})") from None
+            raise ArtifactError(f"{file}: cannot read the report document ({exc})") from None
+        arrays = read_npz(directory / "figures.npz")
+        r = _Reader(file, arrays)
+        r.check(doc, "", dict)
         if doc.get("schema") != SCHEMA:
-            raise ArtifactError(f"{directory / 'report.json'}: schema {doc.get('schema')!r}, expected {SCHEMA!r}")
-        if doc.get("schema_version", 0) > SCHEMA_VERSION:
-            raise ArtifactError(f"{directory / 'report.json'}: schema_version {doc['schema_version']} is newer than this tmscal reads")
+            raise ArtifactError(f"{file}: schema {doc.get('schema')!r}, expected {SCHEMA!r}")
+        version = r.need(doc, "schema_version", int)
+        if version > SCHEMA_VERSION:
+            raise ArtifactError(f"{file}: schema_version {version} is newer than this tmscal reads")
+        sections = []
+        for i, sd in enumerate(r.need(doc, "sections", list)):
+            where = f"sections[{i}]"
+            r.check(sd, where, dict)
+            tables = []
+            for j, td in enumerate(r.need(sd, "tables", list, where)):
+                tw = f"{where}.tables[{j}]"
+                r.check(td, tw, dict)
+                columns = r.strings(td, "columns", tw)
+                rows = r.need(td, "rows", list, tw)
+                for k, row in enumerate(rows):
+                    r.check(row, f"{tw}.rows[{k}]", list)
+                    bad = next((c for c in row if not (c is None or isinstance(c, (str, int, float, bool)))), _NONE)
+                    if bad is not _NONE:
+                        raise ArtifactError(f"{file}: key '{tw}.rows[{k}]' holds {type(bad).__name__}, expected text or numbers")
+                tables.append(Table(r.need(td, "title", str, tw), columns, rows, r.need(td, "note", str, tw)))
+            figures = [r.figure(fd, f"{where}.figures[{j}]") for j, fd in enumerate(r.need(sd, "figures", list, where))]
+            sections.append(Section(r.need(sd, "title", str, where), r.strings(sd, "text", where), tables, figures,
+                                    r.strings(sd, "code", where, optional=True)))
+        return cls(title=r.need(doc, "title", str), sections=sections)
 
-        def fig(d):
-            if d["kind"] == "lines":
-                return LineFigure(
-                    d["title"],
-                    d["xlabel"],
-                    [
-                        Panel(
-                            p["ylabel"],
-                            [Series(s["label"], arrays[s["x"]], arrays[s["y"]], s["style"]) for s in p["series"]],
-                            tuple(p["band"]) if p["band"] else None,
-                        )
-                        for p in d["panels"]
-                    ],
-                )
-            if d["kind"] == "heatmap":
-                return HeatmapFigure(d["title"], d["row_labels"], d["col_labels"], arrays[d["values"]], d["vmin"], d["vmax"])
-            if d["kind"] == "bars":
-                return BarFigure(d["title"], d["ylabel"], d["categories"], d["groups"], d["log"])
-            raise ArtifactError(f"{directory / 'report.json'}: unknown figure kind {d['kind']!r}")
 
-        return cls(
-            title=doc["title"],
-            sections=[
-                Section(
-                    s["title"],
-                    s["text"],
-                    [Table(t["title"], t["columns"], t["rows"], t["note"]) for t in s["tables"]],
-                    [fig(f) for f in s["figures"]],
-                    s.get("code", []),
-                )
-                for s in doc["sections"]
-            ],
-        )
+_NONE = object()
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` (never with pickle); :class:`ArtifactError` if it cannot be read."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {name: z[name] for name in z.files}
+    except FileNotFoundError:
+        raise ArtifactError(f"{path}: missing") from None
+    except Exception as exc:  # BadZipFile, zlib.error, EOFError, ValueError (object arrays), OSError
+        raise ArtifactError(f"{path}: not a readable .npz archive ({type(exc).__name__}: {exc})") from None
+
+
+class _Reader:
+    """Typed access to a loaded ``report.json``, raising :class:`ArtifactError` with the key's path."""
+
+    _TYPES = {str: "a string", int: "an integer", float: "a number", bool: "true/false", list: "a list", dict: "an object"}
+
+    def __init__(self, file: Path, arrays: dict):
+        self.file, self.arrays = file, arrays
+
+    def fail(self, key: str, what: str):
+        raise ArtifactError(f"{self.file}: key {key!r} {what}")
+
+    def check(self, value, key: str, types):
+        """``value`` (at ``key``) if it has one of ``types`` (``float`` takes integers too)."""
+        types = types if isinstance(types, tuple) else (types,)
+        ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+        ok = ok or (float in types and isinstance(value, int) and not isinstance(value, bool))
+        if not ok:
+            expected = " or ".join("null" if t is type(None) else self._TYPES[t] for t in types)
+            self.fail(key or "(top level)", f"is {type(value).__name__}, expected {expected}")
+        return value
+
+    def need(self, d, key: str, types, where: str = "", optional: bool = False, default=None):
+        """``d[key]`` checked against ``types`` (``d`` is an object already checked)."""
+        full = f"{where}.{key}" if where else key
+        if key not in d:
+            if optional:
+                return default
+            self.fail(full, "is missing")
+        return self.check(d[key], full, types)
+
+    def strings(self, d, key: str, where: str, optional: bool = False) -> list[str]:
+        items = self.need(d, key, list, where, optional=optional, default=[])
+        if not all(isinstance(v, str) for v in items):
+            self.fail(f"{where}.{key}", "must be a list of strings")
+        return items
+
+    def array(self, d, key: str, where: str) -> np.ndarray:
+        name = self.need(d, key, str, where)
+        if name not in self.arrays:
+            self.fail(f"{where}.{key}", f"names array {name!r}, which figures.npz does not hold")
+        a = self.arrays[name]
+        if a.dtype.kind not in "fiub":
+            self.fail(f"{where}.{key}", f"names array {name!r} of {a.dtype}, expected numbers")
+        return a
+
+    def number(self, d, key: str, where: str):
+        v = self.need(d, key, (int, float, type(None)), where, optional=True)
+        return None if v is None else float(v)
+
+    def figure(self, d, where: str):
+        self.check(d, where, dict)
+        kind = self.need(d, "kind", str, where)
+        title = self.need(d, "title", str, where)
+        if kind == "lines":
+            panels = []
+            for i, pd_ in enumerate(self.need(d, "panels", list, where)):
+                pw = f"{where}.panels[{i}]"
+                self.check(pd_, pw, dict)
+                band = self.need(pd_, "band", (list, type(None)), pw, optional=True)
+                if band is not None and (len(band) != 2 or not all(b is None or isinstance(b, (int, float)) and not isinstance(b, bool) for b in band)):
+                    self.fail(f"{pw}.band", "must be [lower, upper] (numbers or null)")
+                series = []
+                for j, sd in enumerate(self.need(pd_, "series", list, pw)):
+                    sw = f"{pw}.series[{j}]"
+                    self.check(sd, sw, dict)
+                    x, y = self.array(sd, "x", sw), self.array(sd, "y", sw)
+                    if x.size != y.size:
+                        self.fail(sw, f"has x of {x.size} values and y of {y.size}")
+                    series.append(Series(self.need(sd, "label", str, sw), x, y, self.need(sd, "style", str, sw)))
+                panels.append(Panel(self.need(pd_, "ylabel", str, pw), series, tuple(band) if band else None))
+            return LineFigure(title, self.need(d, "xlabel", str, where), panels)
+        if kind == "heatmap":
+            values = self.array(d, "values", where)
+            rows, cols = self.strings(d, "row_labels", where), self.strings(d, "col_labels", where)
+            if values.shape != (len(rows), len(cols)):
+                self.fail(f"{where}.values", f"has shape {values.shape}, the labels say ({len(rows)}, {len(cols)})")
+            return HeatmapFigure(title, rows, cols, values, self.number(d, "vmin", where), self.number(d, "vmax", where))
+        if kind == "bars":
+            categories = self.strings(d, "categories", where)
+            groups = self.need(d, "groups", dict, where)
+            for name, values in groups.items():
+                if not isinstance(values, list) or len(values) != len(categories) or not all(
+                        v is None or isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                    self.fail(f"{where}.groups.{name}", f"must be a list of {len(categories)} numbers (or null)")
+            return BarFigure(title, self.need(d, "ylabel", str, where), categories, groups,
+                             self.need(d, "log", bool, where, optional=True, default=False))
+        self.fail(f"{where}.kind", f"is {kind!r}, not one of lines, heatmap, bars")
 
 
 def _num(v):

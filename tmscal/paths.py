@@ -34,3 +34,33 @@ def store_root(store: str | os.PathLike | None = None) -> Path:
     if env:
         return Path(env)
     return Path.cwd() / "datasets"
+
+
+NAME_MAX = 100
+_NAME_CHARS = frozenset("_-.+")
+
+
+def check_name(name, what: str = "name") -> str:
+    """``name`` if it may become one directory name, else :class:`~tmscal.errors.ConfigError`.
+
+    The one rule for every name that becomes a path (dataset names, run names, recipe stems):
+    1 to :data:`NAME_MAX` characters, a letter or digit first (any script), then letters,
+    digits, ``_``, ``-``, ``.`` or ``+``. So no ``/``, no ``..``, nothing hidden, no spaces or
+    control characters.
+    """
+    from tmscal.errors import ConfigError
+
+    text = name if isinstance(name, str) else ""
+    ok = (
+        0 < len(text) <= NAME_MAX
+        and text[0].isalnum()
+        and all(c.isalnum() or c in _NAME_CHARS for c in text)
+        and text.isprintable()
+    )
+    if not ok:
+        shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:77] + "..."
+        raise ConfigError(
+            f"{what} {shown} is not allowed: use 1 to {NAME_MAX} letters, digits, '_', '-', '.' or '+', "
+            f"starting with a letter or digit"
+        )
+    return text

@@ -13,8 +13,14 @@ from tmscal.errors import TmscalError
 from tmscal.progress import Progress
 from tmscal.report import render_run
 from tmscal.runs import Run
+from tmscal.text import printable
 
 console = Console(stderr=True)
+
+
+def safe(text) -> str:
+    """A user's string (a name, a path, a message) for rich: markup escaped, control characters shown."""
+    return escape(printable(text))
 
 
 class RichBars(Progress):
@@ -31,7 +37,7 @@ class RichBars(Progress):
             console=console,
             transient=False,
         ) as bars:
-            tid = bars.add_task(escape(description), total=total)  # "[radiator]" is not rich markup
+            tid = bars.add_task(safe(description), total=total)  # "[radiator]" is not rich markup
             yield lambda n=1: bars.advance(tid, n)
 
 
@@ -42,19 +48,49 @@ def progress(quiet: bool) -> Progress | None:
 def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Path:
     """Finish ``run`` with the HTML report and say where it is."""
     final = run.finish(status, message, render=render_run)
+    _say_report(final, quiet)
+    return final
+
+
+def _say_report(final: Path, quiet: bool) -> None:
     if not quiet:
-        console.print(f"report: {final / 'index.html'}")
+        console.print(f"report: {safe(final / 'index.html')}")
+
+
+def finish_with_dataset(run: Run, writer, status: str = "ok", message: str = "", quiet: bool = False) -> Path:
+    """Finish a run that makes a dataset: the run's report first (still under its temporary
+    name), then the dataset is committed, then the run. Inside :func:`recording` and
+    :func:`tmscal.data.store.writing`, a failure or signal at any point leaves neither (the
+    writer undoes its commit), so a user never finds a dataset without its report or a
+    report of a dataset that is not there.
+
+    Returns
+    -------
+    Path
+        The final run directory.
+    """
+    run.prepare(status, message, render=render_run)
+    writer.commit()
+    final = run.commit()
+    _say_report(final, quiet)
     return final
 
 
 @contextlib.contextmanager
-def recording(run: Run, quiet: bool = False):
+def recording(run: Run, quiet: bool = False, *, record_errors: bool = True):
     """Within it, a :class:`~tmscal.errors.TmscalError` still writes ``run`` (status ``error``)
-    before it propagates to the CLI's error mapping; any other exception abandons the run."""
+    before it propagates to the CLI's error mapping (unless ``record_errors`` is False: then,
+    as for any other exception or a signal, the run is abandoned and nothing is left)."""
     try:
         yield run
     except TmscalError as exc:
-        finish(run, "error", str(exc), quiet)
+        if not record_errors or run.tmp_dir is None or not run.tmp_dir.name.endswith(".tmp"):
+            run.abandon()
+            raise
+        try:
+            finish(run, "error", str(exc), quiet)
+        except Exception:  # the error report itself failed: leave nothing rather than half
+            run.abandon()
         raise
     except BaseException:
         run.abandon()
@@ -77,19 +113,20 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
-    with recording(run, quiet), Executor(jobs, scheduler) as executor:
-        ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
-        metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
-        run.metrics, run.document, run.dataset = metrics, document, dataset_info
-        verdicts = check_acceptance(recipe, metrics)
-    run.extra["acceptance"] = verdicts
-    failed = [v for v in verdicts if not v["passed"]]
-    status, message = outcome(run.warnings, failed)
-    finish(run, status, message, quiet)
+    with recording(run, quiet):
+        with Executor(jobs, scheduler) as executor:
+            ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
+            metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
+            run.metrics, run.document, run.dataset = metrics, document, dataset_info
+            verdicts = check_acceptance(recipe, metrics)
+        run.extra["acceptance"] = verdicts
+        failed = [v for v in verdicts if not v["passed"]]
+        status, message = outcome(run.warnings, failed)
+        finish(run, status, message, quiet)
     for w in run.warnings:
-        console.print(f"[yellow]warning[/yellow] ({escape(w.code)}): {escape(w.message)}")
+        console.print(f"[yellow]warning[/yellow] ({safe(w.code)}): {safe(w.message)}")
     for v in failed:
-        console.print(f"[red]acceptance failed[/red]: {escape(v['metric'])} = {v['value']} (needs {escape(v['rule'])})")
+        console.print(f"[red]acceptance failed[/red]: {safe(v['metric'])} = {safe(v['value'])} (needs {safe(v['rule'])})")
     return EXIT_OF_STATUS[status]
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from tmscal.cli import options as O
-from tmscal.cli.common import console, finish, progress, recording
+from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe
 from tmscal.cli.main import datasets_app
 from tmscal.data import store
 from tmscal.errors import ConfigError
@@ -59,17 +59,18 @@ def make(
     store.check_free(name, store_dir, force=force)
     run = start_run("datasets make", name=f"datasets-make-{name}", out_root=out, seed=seed)
     run.t0 = t0
-    with recording(run, quiet):
+    with recording(run, quiet), store.writing(name, store_dir, force=force) as writer:
         ds = make_bev(cases=cases, seed=seed, perturb=perturb, ambients=amb, jobs=jobs, progress=progress(quiet),
                       name=name, noise=noise, jitter=jitter, scheduler=scheduler)
-        path = store.save(ds, store_dir, force=force)
-    run.dataset = {"name": name, "sha256": ds.content_sha256()}
-    run.metrics = {**make_report.metrics(ds), "parquet_bytes": (path / "data.parquet").stat().st_size}
-    run.extra = {"command_line": ds.provenance["command_line"], "store_path": str(path)}
-    run.document = make_report.document(ds)
-    ok = make_report.balance_ok(ds)
+        staged = writer.stage(ds)
+        run.dataset = {"name": name, "sha256": ds.content_sha256()}
+        run.metrics = {**make_report.metrics(ds), "parquet_bytes": (staged / "data.parquet").stat().st_size}
+        run.extra = {"command_line": ds.provenance["command_line"], "store_path": str(writer.target)}
+        run.document = make_report.document(ds)
+        ok = make_report.balance_ok(ds)
+        finish_with_dataset(run, writer, "ok" if ok else "acceptance_failed",
+                            "" if ok else f"a heat balance misses {make_report.BALANCE_TOLERANCE_PCT:g} %", quiet)
     if not quiet:
-        console.print(f"dataset {name}: {ds.n_cases} cases, {len(ds.table)} samples, {len(ds.channels)} channels -> {path}")
-    finish(run, "ok" if ok else "acceptance_failed",
-           "" if ok else f"a heat balance misses {make_report.BALANCE_TOLERANCE_PCT:g} %", quiet)
+        console.print(f"dataset {safe(name)}: {ds.n_cases} cases, {len(ds.table)} samples, {len(ds.channels)} channels "
+                      f"-> {safe(writer.target)}")
     return 0 if ok else 1

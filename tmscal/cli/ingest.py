@@ -8,10 +8,10 @@ from pathlib import Path
 import typer
 
 from tmscal.cli import options as O
-from tmscal.cli.common import console, finish, progress
+from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe
 from tmscal.cli.main import app
 from tmscal.data import store
-from tmscal.data.ingest import DEFAULT_MAX_GAP, command_line_of, ingest_to_store
+from tmscal.data.ingest import DEFAULT_MAX_GAP, command_line_of, ingest as ingest_sources
 from tmscal.data.ingest_report import ingest_report
 from tmscal.runs import start_run
 
@@ -43,30 +43,33 @@ def ingest(
     if force:
         args.append("--force")
     command_line = command_line_of(["ingest", *args])
-    ds, path = ingest_to_store(
-        sources, name=dataset, store=store_dir, force=force, channel_map=channels, case_column=case_column,
-        resample=resample, max_gap=max_gap, sep=sep, decimal=decimal, command_line=command_line,
-        progress=progress(quiet),
-    )
-    meta = store.read_metadata(path)
-    run = start_run("ingest", name=f"ingest-{dataset}", out_root=out,
-                    dataset={"name": dataset, "sha256": meta["content_sha256"]})
-    gaps = ds.provenance["gaps_filled"]
-    run.metrics = {
-        "cases": ds.n_cases,
-        "samples": len(ds.table),
-        "channels": len(ds.channels),
-        "duration_s": sum(c["duration_s"] for c in ds.cases),
-        "dt_s": ds.dt,
-        "gaps_filled": sum(g["gaps"] for g in gaps.values()),
-        "samples_filled": sum(g["samples"] for g in gaps.values()),
-        "resampled": ds.provenance["resampling"] is not None,
-    }
+    store.check_free(dataset, store_dir, force=force)  # before anything is written
+    run = start_run("ingest", name=f"ingest-{dataset}", out_root=out)
     run.t0 = t0  # the run's wall time includes the ingest before it
-    run.extra = {"command_line": command_line, "store_path": str(path)}
-    run.document = ingest_report(ds)
+    # bad input leaves nothing: no dataset, no run directory (record_errors=False)
+    with recording(run, quiet, record_errors=False), store.writing(dataset, store_dir, force=force) as writer:
+        ds = ingest_sources(
+            sources, name=dataset, channel_map=channels, case_column=case_column, resample=resample,
+            max_gap=max_gap, sep=sep, decimal=decimal, command_line=command_line, progress=progress(quiet),
+        )
+        writer.stage(ds)
+        run.dataset = {"name": dataset, "sha256": ds.content_sha256()}
+        gaps = ds.provenance["gaps_filled"]
+        run.metrics = {
+            "cases": ds.n_cases,
+            "samples": len(ds.table),
+            "channels": len(ds.channels),
+            "duration_s": sum(c["duration_s"] for c in ds.cases),
+            "dt_s": ds.dt,
+            "gaps_filled": sum(g["gaps"] for g in gaps.values()),
+            "samples_filled": sum(g["samples"] for g in gaps.values()),
+            "resampled": ds.provenance["resampling"] is not None,
+        }
+        run.extra = {"command_line": command_line, "store_path": str(writer.target)}
+        run.document = ingest_report(ds)
+        finish_with_dataset(run, writer, "ok", quiet=quiet)
     if not quiet:
         console.print(
-            f"dataset {dataset}: {ds.n_cases} case(s), {len(ds.table)} samples, {len(ds.channels)} channels -> {path}"
+            f"dataset {safe(dataset)}: {ds.n_cases} case(s), {len(ds.table)} samples, {len(ds.channels)} channels "
+            f"-> {safe(writer.target)}"
         )
-    finish(run, "ok", quiet=quiet)

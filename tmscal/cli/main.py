@@ -3,11 +3,13 @@
 Exit codes: 0 ok; 1 ran, but the recipe's acceptance thresholds were not met; 2 usage, config
 or data error (message on stderr, no traceback unless ``--debug``); 3 solver or numerical
 failure; 4 ran, but degraded (a warning that changes the result: see ``warnings`` in
-summary.json); 130 interrupted.
+summary.json); 5 internal error (an unexpected exception: a bug in tmscal); 130 interrupted by
+SIGINT, 143 by SIGTERM (both clean up first: see :mod:`tmscal.interrupt`).
 """
 
 from __future__ import annotations
 
+import errno
 import sys
 import traceback
 
@@ -15,9 +17,12 @@ import click
 import typer
 
 from tmscal import __version__
+from tmscal import interrupt
 from tmscal.errors import TmscalError
+from tmscal.text import one_line
 
-EXIT_OK, EXIT_ACCEPTANCE, EXIT_USAGE, EXIT_SOLVER, EXIT_DEGRADED, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
+EXIT_OK, EXIT_ACCEPTANCE, EXIT_USAGE, EXIT_SOLVER, EXIT_DEGRADED, EXIT_INTERNAL = 0, 1, 2, 3, 4, 5
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143
 
 app = typer.Typer(
     name="tmscal",
@@ -56,31 +61,60 @@ def run(argv: list[str] | None = None) -> int:
     _register()
     argv = list(sys.argv[1:] if argv is None else argv)
     _state["debug"] = "--debug" in argv
+    interrupt.reset_steps()
+    try:
+        with interrupt.handling_signals():
+            return _run(argv)
+    except interrupt.Interrupted as exc:  # a signal during the clean-up of another failure
+        _error("interrupted")
+        return exc.exit_code
+
+
+def _error(message: str) -> None:
+    typer.echo(one_line(message), err=True)
+
+
+def _run(argv: list[str]) -> int:
     try:
         result = app(args=argv, prog_name="tmscal", standalone_mode=False)
         return int(result or 0) if isinstance(result, int) else 0
     except TmscalError as exc:
         if _state["debug"]:
             traceback.print_exc()
-        typer.echo(f"error: {exc}", err=True)
+        _error(f"error: {exc}")
+        return exc.exit_code
+    except interrupt.Interrupted as exc:
+        _error("interrupted")
         return exc.exit_code
     except (click.exceptions.Exit, typer.Exit) as exc:
+        if exc.exit_code == EXIT_INTERRUPTED:  # typer's translation of a KeyboardInterrupt
+            _error("interrupted")
         return exc.exit_code
-    except (click.exceptions.Abort, typer.Abort):
-        typer.echo("interrupted", err=True)
+    except (click.exceptions.Abort, typer.Abort, KeyboardInterrupt):
+        _error("interrupted")
         return EXIT_INTERRUPTED
     except (click.ClickException, typer.TyperException) as exc:
         # typer >= 0.29 raises its own copy of click's usage errors (TyperException)
         exc.show()
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        return EXIT_INTERRUPTED
-    except Exception as exc:  # an unexpected failure is a bug; say so plainly
+    except OSError as exc:
+        if exc.filename is None or exc.errno in (None, errno.EBADF, errno.EINVAL, errno.EFAULT):
+            return _internal(exc)
+        # the machine, not the input or tmscal: a full disk, a read-only or unreadable place
         if _state["debug"]:
             traceback.print_exc()
-        typer.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", err=True)
-        return EXIT_SOLVER
+        where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
+        _error(f"error: {where}: {exc.strerror or exc}")
+        return EXIT_USAGE
+    except Exception as exc:  # an unexpected failure is a bug; say so plainly
+        return _internal(exc)
+
+
+def _internal(exc: Exception) -> int:
+    if _state["debug"]:
+        traceback.print_exc()
+    _error(f"internal error (a bug in tmscal): {type(exc).__name__}: {exc} (rerun with --debug for the traceback, and report it)")
+    return EXIT_INTERNAL
 
 
 def main() -> None:

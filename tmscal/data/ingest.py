@@ -156,7 +156,8 @@ def ingest(
 
 
 def ingest_to_store(sources, *, name: str, store=None, force: bool = False, **options) -> tuple[Dataset, Path]:
-    """:func:`ingest`, then save to the store; refuses up front to replace a dataset without ``force``.
+    """:func:`ingest`, then save to the store; refuses up front to replace a dataset without
+    ``force``, or one another process is writing (:func:`tmscal.data.store.writing`).
 
     Returns
     -------
@@ -164,9 +165,10 @@ def ingest_to_store(sources, *, name: str, store=None, force: bool = False, **op
     directory : Path
         Where it was saved.
     """
-    _store.check_free(name, store, force=force)
-    ds = ingest(sources, name=name, **options)
-    return ds, _store.save(ds, store, force=force)
+    with _store.writing(name, store, force=force) as writer:
+        ds = ingest(sources, name=name, **options)
+        writer.stage(ds)
+        return ds, writer.commit()
 
 
 def sources_match(name: str, sources, channel_map=None, store=None) -> bool:

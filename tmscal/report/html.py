@@ -24,6 +24,7 @@ from tmscal.document import Document, Table
 from tmscal.errors import ArtifactError, NotFoundError
 from tmscal.report.figures import figure_svg
 from tmscal.report.format import MISSING, flatten, format_duration, format_number, format_timestamp, format_value
+from tmscal.runs import load_summary
 
 _STATUS_LABELS = {"ok": "ok", "acceptance_failed": "acceptance failed", "degraded": "degraded", "error": "error"}
 
@@ -57,15 +58,9 @@ def render_run(run_dir: str | Path) -> Path:
         ``summary.json`` or the saved report document cannot be read.
     """
     run_dir = Path(run_dir)
-    summary_path = run_dir / "summary.json"
-    if not summary_path.is_file():
-        raise NotFoundError(f"{run_dir}: no summary.json, so this is not a run directory (reports/<name>/<timestamp>/)")
-    try:
-        summary = json.loads(summary_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ArtifactError(f"{summary_path}: cannot read the run summary ({exc})") from None
-    if not isinstance(summary, dict):
-        raise ArtifactError(f"{summary_path}: expected a JSON object, found {type(summary).__name__}")
+    if not run_dir.is_dir():
+        raise NotFoundError(f"{run_dir}: no such run directory (reports/<name>/<timestamp>/)")
+    summary = load_summary(run_dir)
     artifacts = run_dir / "artifacts"
     document = Document.load(artifacts) if (artifacts / "report.json").is_file() else None
     out = run_dir / "index.html"
