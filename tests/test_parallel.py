@@ -123,3 +123,38 @@ def test_unreachable_scheduler_is_a_config_error(monkeypatch):
     monkeypatch.setattr(parallel, "CONNECT_TIMEOUT_S", 0.3)
     with pytest.raises(ConfigError, match=r"cannot connect to the Dask scheduler at tcp://127\.0\.0\.1:1"):
         Executor(scheduler="tcp://127.0.0.1:1")
+
+
+def slow_square(i):
+    time.sleep(0.3)
+    return np.full(3, float(i * i))
+
+
+class KillAWorker(Progress):
+    """Kills one of the cluster's worker processes (SIGKILL) when the first job is done."""
+
+    def __init__(self, client):
+        self.client, self.killed = client, None
+
+    @contextlib.contextmanager
+    def task(self, description, total=None):
+        def advance(n=1):
+            if self.killed is None:
+                import os
+                import signal
+
+                pids = self.client.run(os.getpid)  # {worker address: pid}
+                self.killed = sorted(pids.values())[0]
+                os.kill(self.killed, signal.SIGKILL)
+
+        yield advance
+
+
+def test_a_killed_dask_worker_is_replaced_and_the_result_equals_serial():
+    items = list(range(12))
+    with Executor(jobs=2, scheduler="local") as ex:
+        killer = KillAWorker(ex._client)
+        got = ex.map(slow_square, items, killer)
+    assert killer.killed is not None
+    want = Executor().map(slow_square, items)
+    assert all(np.array_equal(a, b) for a, b in zip(got, want)) and len(got) == len(want)

@@ -14,6 +14,9 @@ Rules for the jobs
   seed carried by the item (``numpy.random.default_rng(item.seed)``), never from a global
   RNG or state shared between jobs.
 - A job must not modify its item: under joblib, large arrays arrive as read-only memory maps.
+- A job may run more than once: on a Dask cluster a job whose worker died is re-run
+  elsewhere (the scheduler's own rescheduling, then up to :data:`DASK_RETRIES` retries), so it
+  must have no side effects beyond its result.
 """
 
 from __future__ import annotations
@@ -29,6 +32,10 @@ from tmscal.errors import ConfigError, TmscalError
 from tmscal.progress import Progress, of
 
 CONNECT_TIMEOUT_S = 10.0
+DASK_RETRIES = 3
+"""Times a job is re-run when its Dask worker died or its result was lost (a job's own
+exception is returned, not raised, so it is never retried): jobs are pure functions of their
+items, so a re-run gives the same result."""
 
 
 class JobError(RuntimeError):
@@ -192,7 +199,8 @@ class Executor:
     def _dask_outcomes(self, fn: Callable, items: list) -> Iterator[tuple[int, bool, Any, str]]:
         from distributed import as_completed
 
-        futures = self._client.map(functools.partial(_run_one, fn), range(len(items)), items, pure=False)
+        futures = self._client.map(functools.partial(_run_one, fn), range(len(items)), items, pure=False,
+                                   retries=DASK_RETRIES)
         index_of = {future.key: i for i, future in enumerate(futures)}
         try:
             for future in as_completed(futures, loop=self._client.loop):

@@ -25,6 +25,8 @@ from typing import Any, Callable
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tmscal.errors import ConfigError, NotFoundError
+from tmscal.paths import check_name
+from tmscal.tomlfiles import explain, read_toml
 
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
@@ -142,53 +144,65 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 
 
 # -- loading ----------------------------------------------------------------------
-def _pretty(err: dict) -> str:
-    loc = ".".join(str(p) for p in err["loc"])
-    if err["type"] == "extra_forbidden":
-        return f"unknown key {loc!r}"
-    if err["type"] == "missing":
-        return f"missing key {loc!r}"
-    return f"{loc}: {err['msg']}"
-
-
 def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, overrides: list[str] = ()) -> Recipe:
     """Read, override and validate a recipe for ``command``.
+
+    Every error is one line naming the file, the key, what was given and what is allowed.
 
     Raises
     ------
     NotFoundError
         No such file.
     ConfigError
-        Bad TOML, an unknown kind, a kind of another command, unknown or invalid keys.
+        Not a UTF-8 TOML file, a file name that cannot name a run, an unknown kind, a kind of
+        another command, unknown or invalid keys (in ``[[compare]]`` variants too).
     """
     for module in KIND_MODULES:
         importlib.import_module(module)
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise NotFoundError(f"recipe {path} does not exist")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    check_name(path.stem, f"{path}: the recipe's name (its file stem)")
+    data = read_toml(path, "recipe")
     data = apply_overrides(data, list(overrides))
     if dataset is not None:
         data["dataset"] = dataset
     kind = data.get("kind")
     if kind is None:
         raise ConfigError(f"{path}: missing key 'kind' (one of {', '.join(kinds_of(command)) or 'none yet'})")
-    if kind not in _KINDS:
+    if not isinstance(kind, str) or kind not in _KINDS:
         raise ConfigError(f"{path}: unknown kind {kind!r}; known kinds: {', '.join(sorted(_KINDS))}")
     owner, cls = _KINDS[kind]
     if owner != command:
         raise ConfigError(f"{path}: kind {kind!r} is a recipe for `tmscal {owner}`, not `tmscal {command}`")
-    try:
-        recipe = cls.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(f"{path}: " + "; ".join(_pretty(e) for e in exc.errors())) from None
+    recipe = validate(cls, data, str(path))
     recipe.name, recipe.path = path.stem, str(path)
     for key, rule in recipe.acceptance.items():
         parse_threshold(rule, key, path)
+    _check_variants(cls, recipe, str(path))
     return recipe
+
+
+def validate(cls: type[Recipe], data: dict, where: str) -> Recipe:
+    """``cls.model_validate(data)``; a :class:`ConfigError` of one line naming ``where`` and the keys."""
+    try:
+        return cls.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{where}: {explain(exc, cls)}") from None
+
+
+def _check_variants(cls: type[Recipe], recipe: Recipe, where: str) -> None:
+    """Each ``[[compare]]`` variant (``{name, set}``) is a valid recipe of the same kind, now
+    rather than after the main fit."""
+    for i, variant in enumerate(getattr(recipe, "compare", None) or []):
+        changes = getattr(variant, "set", None)
+        if not isinstance(changes, dict):
+            continue
+        data = recipe.model_dump(mode="json", exclude={"compare"})
+        label = f"{where}: [[compare]] {getattr(variant, 'name', i)!r}"
+        for key, value in changes.items():
+            set_dotted(data, key, value, f"{label}: {key!r}")
+        validate(cls, data, label)
 
 
 # -- acceptance ---------------------------------------------------------------------
@@ -245,10 +259,7 @@ def command_of(path: str | Path) -> str:
     for module in KIND_MODULES:
         importlib.import_module(module)
     path = Path(path)
-    try:
-        kind = tomllib.loads(path.read_text(encoding="utf-8")).get("kind")
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    if kind not in _KINDS:
+    kind = read_toml(path, "recipe").get("kind")
+    if not isinstance(kind, str) or kind not in _KINDS:
         raise ConfigError(f"{path}: unknown kind {kind!r}; known kinds: {', '.join(sorted(_KINDS))}")
     return _KINDS[kind][0]

@@ -23,7 +23,6 @@ Unknown keys are errors naming the key and the file.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Literal
 
@@ -31,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from tmscal.data import units as U
 from tmscal.errors import ConfigError, UnitError
+from tmscal.tomlfiles import explain, read_toml
 
 ROLES = ("time", "case", "state", "input", "disturbance", "output")
 Attribute = str | int | float | bool
@@ -75,7 +75,7 @@ class ChannelMap(_Strict):
     source: SourceSpec = SourceSpec()
     channels: dict[str, ChannelSpec]
     cases: dict[str, dict[str, Attribute]] = {}
-    path: str | None = None
+    path: str | None = Field(default=None, exclude=True)
 
     @model_validator(mode="after")
     def _roles(self):
@@ -152,13 +152,7 @@ def load(path: str | Path) -> ChannelMap:
         A unit outside the allow-list, or a ``source_unit`` of another quantity than ``unit``.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such channel map") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return from_dict(data, path=str(path))
+    return from_dict(read_toml(path, "channel map"), path=str(path))
 
 
 def from_dict(data: dict, *, path: str | None = None) -> ChannelMap:
@@ -168,20 +162,6 @@ def from_dict(data: dict, *, path: str | None = None) -> ChannelMap:
     try:
         cmap = ChannelMap(**data, path=path)
     except ValidationError as exc:
-        raise ConfigError(f"{path or 'channel map'}: {_describe(exc)}") from None
+        raise ConfigError(f"{path or 'channel map'}: {explain(exc, ChannelMap)}") from None
     check_units(cmap)
     return cmap
-
-
-def _describe(exc: ValidationError) -> str:
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"])
-        if err["type"] == "extra_forbidden":
-            parts.append(f"unknown key {loc!r}")
-        elif err["type"] == "missing":
-            parts.append(f"missing key {loc!r}")
-        else:
-            msg = err["msg"].removeprefix("Value error, ")
-            parts.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(parts)

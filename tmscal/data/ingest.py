@@ -18,6 +18,7 @@ import hashlib
 import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pandas as pd
@@ -45,18 +46,19 @@ class _Stream:
     """Channels of one file sharing one time base, all cases of the file at once.
 
     ``t`` (s) and ``case`` (0-based within the file) have one entry per sample; the file's
-    cases are contiguous and in order. ``rows`` maps a sample to its line in the file.
+    cases are contiguous and in order. ``row_of`` maps a sample (before ``perm`` sorted the
+    cases together) to its line in the file.
     """
 
     t: np.ndarray
     case: np.ndarray
     values: dict[str, np.ndarray]
-    first_row: int
+    row_of: Callable[[int], int]
     perm: np.ndarray | None = None
     where: str = ""
 
     def row(self, i: int) -> int:
-        return self.first_row + int(i if self.perm is None else self.perm[i])
+        return self.row_of(int(i if self.perm is None else self.perm[i]))
 
     def case_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """First and one-past-last sample of each case, shape (n_cases,) each."""
@@ -289,7 +291,7 @@ def _numeric(raw: RawSource, column: str, values: np.ndarray) -> np.ndarray:
         return values
     if values.dtype.kind in "iub":
         return values.astype(float)
-    raise DataError(f"expected numbers, found {values.dtype} values", file=raw.path, column=column, row=raw.first_row)
+    raise DataError(f"expected numbers, found {values.dtype} values", file=raw.path, column=column, row=raw.row(0))
 
 
 def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.ChannelSpec) -> np.ndarray:
@@ -313,12 +315,12 @@ def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.Chan
             i = int(bad[0])
             raise DataError(
                 f"expected a time in s or an ISO 8601 timestamp, found {values[i]!r}", file=raw.path, column=column,
-                row=raw.first_row + i,
+                row=raw.row(i),
             )
         stamps = pd.DatetimeIndex(stamps)
     missing = np.flatnonzero(stamps.isna())
     if missing.size:
-        raise DataError("missing timestamp", file=raw.path, column=column, row=raw.first_row + int(missing[0]))
+        raise DataError("missing timestamp", file=raw.path, column=column, row=raw.row(missing[0]))
     ns = stamps.as_unit("ns").asi8
     return (ns - ns[0]) * 1e-9
 
@@ -327,7 +329,7 @@ def _case_codes(raw: RawSource, column: str, values: np.ndarray) -> tuple[np.nda
     """Per sample the case index (in order of first appearance) and each case's label."""
     missing = pd.isna(values)
     if missing.any():
-        raise DataError("missing case label", file=raw.path, column=column, row=raw.first_row + int(np.argmax(missing)))
+        raise DataError("missing case label", file=raw.path, column=column, row=raw.row(np.argmax(missing)))
     codes, uniques = pd.factorize(values, sort=False)
     labels = [
         str(int(u)) if isinstance(u, (float, np.floating)) and float(u).is_integer() else str(u) for u in uniques
@@ -351,11 +353,16 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
                 if not np.array_equal(raw.signals[cmap.source_of(n)][0], t):
                     raise DataError("channels of one group have different timestamps", file=raw.path, column=cmap.source_of(n))
             values = {n: raw.signals[cmap.source_of(n)][1] for n in members}
-            out.append(_Stream(t=t, case=np.zeros(len(t), np.int64), values=values, first_row=1, where=f"group {g}"))
+            if not len(t):
+                raise DataError(f"channel group {g} holds no samples", file=raw.path, column=cmap.source_of(members[0]))
+            out.append(_Stream(t=t, case=np.zeros(len(t), np.int64), values=values, row_of=lambda i: i + 1,
+                               where=f"group {g}"))
         return out, [raw.path.stem]
 
     cols = raw.columns
     n_rows = raw.n_rows
+    if n_rows == 0:
+        raise DataError("the file holds no samples", file=raw.path)
     if case_column:
         case, labels = _case_codes(raw, case_column, cols.pop(case_column))
     else:
@@ -382,7 +389,7 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
         starts = np.r_[0, np.flatnonzero(np.diff(case)) + 1]
         index = np.arange(n_rows) - np.repeat(starts, np.diff(np.r_[starts, n_rows]))
         t = index * cmap.source.dt
-    return [_Stream(t=t, case=case, values=values, first_row=raw.first_row, perm=perm)], labels
+    return [_Stream(t=t, case=case, values=values, row_of=raw.row, perm=perm)], labels
 
 
 # -- validation ---------------------------------------------------------------------------
@@ -393,6 +400,9 @@ def _check_time(raw: RawSource, column: str, s: _Stream) -> None:
     missing = np.flatnonzero(np.isnan(s.t))
     if missing.size:
         raise DataError("missing time value", file=raw.path, column=column, row=s.row(missing[0]))
+    huge = np.flatnonzero(~(np.abs(s.t) <= MAX_ABS))
+    if huge.size:
+        raise DataError(f"time {float(s.t[huge[0]])!r} s is {_too_large}", file=raw.path, column=column, row=s.row(huge[0]))
     d = np.diff(s.t)
     bad = np.flatnonzero((d <= 0) & (s.case[1:] == s.case[:-1]))
     if bad.size:
@@ -402,6 +412,21 @@ def _check_time(raw: RawSource, column: str, s: _Stream) -> None:
             else f"time goes backwards: {s.t[i + 1]:g} s after {s.t[i]:g} s in row {s.row(i)}"
         )
         raise DataError(f"{what}; timestamps must increase", file=raw.path, column=column, row=s.row(i + 1))
+
+
+MAX_ABS = 1e150
+"""The largest magnitude a sample may have (in its canonical unit): tmscal squares and sums
+samples (errors, Gram matrices), which must stay finite in 64-bit floats."""
+_too_large = f"not finite or larger than {MAX_ABS:g} in magnitude; a sample must be a finite number (leave the cell empty if it is missing)"
+
+
+def _check_finite(raw: RawSource, cmap: cm.ChannelMap, name: str, s: _Stream) -> None:
+    """No infinite or absurdly large value in channel ``name`` (NaN is a gap, filled or refused later)."""
+    v = s.values[name]
+    bad = np.flatnonzero(np.abs(v) > MAX_ABS)  # NaN compares False: gaps are not flagged here
+    if bad.size:
+        raise DataError(f"value {float(v[bad[0]])!r} is {_too_large}", file=raw.path, column=cmap.source_of(name),
+                        row=s.row(bad[0]))
 
 
 def _fill(raw: RawSource, cmap: cm.ChannelMap, s: _Stream, max_gap: int, gaps: dict) -> None:
@@ -499,6 +524,7 @@ def _block(raw: RawSource, cmap: cm.ChannelMap, case_column, step, max_gap, *, m
             _check_dt(raw, cmap, s)
         for name in list(s.values):
             s.values[name], source_units[name] = _convert(raw, cmap, name, s.values[name])
+            _check_finite(raw, cmap, name, s)
         _fill(raw, cmap, s, max_gap, gaps)
     if step is None:
         case, t, values = _align_exact(streams, raw.path)

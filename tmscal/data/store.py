@@ -169,17 +169,25 @@ def writing(name: str, store=None, *, force: bool = False):
         The dataset exists (without ``force``), or another live process is writing it.
     """
     target = check_free(name, store, force=force)
+    made = [d for d in (target.parent, *target.parent.parents) if not d.exists()]
     target.parent.mkdir(parents=True, exist_ok=True)
-    with _locked(target):
-        _clear_stale(target)
-        check_free(name, store, force=force)  # again, now that no one else can write it
-        writer = DatasetWriter(target, force)
-        try:
-            yield writer
-        except BaseException:
-            writer._roll_back()
-            raise
-        writer._finalise()
+    try:
+        with _locked(target):
+            _clear_stale(target)
+            check_free(name, store, force=force)  # again, now that no one else can write it
+            writer = DatasetWriter(target, force)
+            try:
+                yield writer
+            except BaseException:
+                writer._roll_back()
+                raise
+            writer._finalise()
+    finally:
+        for d in made:  # a store made for a write that failed: leave nothing
+            try:
+                d.rmdir()
+            except OSError:
+                break
 
 
 def save(ds: Dataset, store=None, *, force: bool = False) -> Path:

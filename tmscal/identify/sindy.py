@@ -30,7 +30,7 @@ from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.identify.sparse_fit import FitSetup, build_library, canonical_units, fit_models, is_flow, is_temperature, rescales_for
 from tmscal.parallel import Executor
 from tmscal.progress import of
-from tmscal.recipes import runner, set_dotted
+from tmscal.recipes import runner, set_dotted, validate
 
 
 REFINE_MAX_CASES = 60
@@ -445,10 +445,7 @@ def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=
     data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance"})
     for key, value in variant.set.items():
         set_dotted(data, key, value, f"[[compare]] {variant.name}: {key}")
-    try:
-        vr = SindyRecipe.model_validate({**data, "compare": [], "evaluate": {"datasets": []}})
-    except Exception as exc:
-        raise ConfigError(f"[[compare]] {variant.name!r}: {exc}") from None
+    vr = validate(SindyRecipe, {**data, "compare": [], "evaluate": {"datasets": []}}, f"[[compare]] {variant.name!r}")
     vr.name = f"{recipe.name}:{variant.name}"
     res = identify(vr, executor, progress, compare=False, store_dir=store_dir)
     row = {"name": variant.name, "set": variant.set}

@@ -324,6 +324,8 @@ class Term:
     @classmethod
     def from_dict(cls, d: Mapping) -> "Term":
         """A term from :meth:`to_dict`; :class:`ArtifactError` if malformed or its name does not match."""
+        if not isinstance(d, Mapping) or not isinstance(d.get("factors"), list) or not all(isinstance(f, Mapping) for f in d["factors"]):
+            raise ArtifactError(f"term {str(d)[:60]!r}: expected an object with a list 'factors' of objects")
         try:
             factors = tuple((_factor_from_dict(f), int(f.get("power", 1))) for f in d["factors"])
             term = cls(factors)
@@ -634,6 +636,8 @@ class Library:
     @classmethod
     def from_dict(cls, d: Mapping) -> "Library":
         """A library from :meth:`to_dict`; :class:`ArtifactError` if malformed."""
+        if not isinstance(d, Mapping) or not isinstance(d.get("terms"), list) or not isinstance(d.get("variables"), list):
+            raise ArtifactError(f"term library: expected an object with lists 'terms' and 'variables', got {str(d)[:60]!r}")
         try:
             terms = [Term.from_dict(t) for t in d["terms"]]
             return cls(terms, list(d["variables"]))

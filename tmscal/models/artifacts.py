@@ -177,8 +177,8 @@ def load_artifact(path, spec: ArtifactSpec) -> Artifact:
         raise NotFoundError(f"artifact {path} does not exist")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=_reject_constant)
-    except (json.JSONDecodeError, ValueError) as exc:
-        raise ArtifactError(f"{path}: not a valid JSON artifact ({exc})") from None
+    except (OSError, ValueError, RecursionError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ArtifactError(f"{path}: not a valid JSON artifact ({type(exc).__name__}: {exc})") from None
     if not isinstance(doc, dict):
         raise ArtifactError(f"{path}: expected a JSON object at the top level")
     schema, version = doc.get("schema"), doc.get("schema_version")
@@ -214,7 +214,7 @@ def _read_arrays(path: Path, info) -> dict[str, np.ndarray]:
     if not isinstance(info, dict) or not isinstance(info.get("file"), str) or not isinstance(info.get("sha256"), str):
         raise ArtifactError(f"{path}: key 'arrays' must hold 'file' and 'sha256'")
     npz = path.parent / info["file"]
-    if npz.parent != path.parent:
+    if npz.parent != path.parent or not info["file"] or info["file"] in (".", ".."):
         raise ArtifactError(f"{path}: key 'arrays.file' must name a file beside the artifact, got {info['file']!r}")
     if not npz.is_file():
         raise ArtifactError(f"{path}: its arrays file {npz.name} is missing")
@@ -226,6 +226,8 @@ def _read_arrays(path: Path, info) -> dict[str, np.ndarray]:
             return {name: z[name] for name in z.files}
     except ValueError as exc:  # object arrays need pickle: refused
         raise ArtifactError(f"{path}: {npz.name} cannot be read without pickle ({exc})") from None
+    except Exception as exc:  # not a zip (BadZipFile), truncated (EOFError, zlib.error), a bad member
+        raise ArtifactError(f"{path}: {npz.name} is not a readable .npz archive ({type(exc).__name__}: {exc})") from None
 
 
 # --- validation ------------------------------------------------------------------------------
@@ -417,8 +419,11 @@ def load_model(path) -> Model:
     )
     try:
         model = _MODEL_KINDS[kind](record)
-    except (ValueError, KeyError, IndexError) as exc:
-        raise ArtifactError(f"{art.path}: the {kind!r} builder could not rebuild the model ({exc})") from None
+    except ArtifactError:
+        raise
+    except (ValueError, KeyError, IndexError, TypeError, AttributeError, RuntimeError) as exc:
+        # a payload that passed the schema but not the builder (CasADi raises RuntimeError)
+        raise ArtifactError(f"{art.path}: the {kind!r} builder could not rebuild the model ({type(exc).__name__}: {exc})") from None
     for group in _SIGNAL_GROUPS:
         if tuple(getattr(model, group)) != groups[group]:
             raise ArtifactError(f"{art.path}: the {kind!r} builder made {group} that differ from the stored key {group!r}")

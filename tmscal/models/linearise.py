@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from tmscal.models.casadi_tools import cached, symbols
-from tmscal.models.protocol import Model
+from tmscal.models.protocol import Model, casadi_name
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ def jacobian_function(model: Model) -> ca.Function:
         x, u, d, p = symbols(model)
         f, h = model.f(x, u, d, p), model.h(x, u, d, p)
         outs = [f, h] + [ca.jacobian(e, v) for e in (f, h) for v in (x, u, d)]
-        return ca.Function(f"{model.name}_jac", [x, u, d, p], outs)
+        return ca.Function(casadi_name(model.name, "jac"), [x, u, d, p], outs)
 
     return cached(("jacobians",), model, build)
 

@@ -9,12 +9,37 @@ CasADi functions. Simulation, linearisation, MPC and NMPC all use these two func
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from tmscal.errors import ConfigError
+
+
+_NOT_NAME = re.compile(r"[^A-Za-z0-9]+")
+_RESERVED = {"null", "jac", "hess"}
+
+
+def casadi_name(*parts) -> str:
+    """A valid CasADi function name made of ``parts`` (a model's name, a suffix).
+
+    CasADi names start with a letter, then letters, digits and single underscores, and are not
+    ``null``, ``jac`` or ``hess``. Users' names (``T-out``, ``T out``, ``Vorlauf/Rücklauf``)
+    stay what they are in signals, reports and artifacts; only the CasADi objects built from
+    them get the sanitised form: every run of other characters becomes one ``_``.
+
+    Examples
+    --------
+    >>> casadi_name("T-out model", "f"), casadi_name("1st", "step"), casadi_name("__")
+    ('T_out_model_f', 'm_1st_step', 'm')
+    """
+    words = [w for p in parts for w in _NOT_NAME.split(str(p)) if w]
+    name = "_".join(words) or "m"
+    if not name[0].isalpha() or not name.isascii() or name in _RESERVED:
+        name = f"m_{name}"
+    return name
 
 
 @dataclass(frozen=True)
@@ -93,8 +118,8 @@ class Model(SignalNames):
         cls, name, *, x, u, d, p, xdot, y, states, inputs, disturbances, outputs, params, p_value, meta=None
     ) -> "Model":
         """Build a model from CasADi symbols ``x, u, d, p`` and expressions ``xdot, y``."""
-        f = ca.Function(f"{name}_f", [x, u, d, p], [xdot], ["x", "u", "d", "p"], ["xdot"])
-        h = ca.Function(f"{name}_h", [x, u, d, p], [y], ["x", "u", "d", "p"], ["y"])
+        f = ca.Function(casadi_name(name, "f"), [x, u, d, p], [xdot], ["x", "u", "d", "p"], ["xdot"])
+        h = ca.Function(casadi_name(name, "h"), [x, u, d, p], [y], ["x", "u", "d", "p"], ["y"])
         model = cls(
             name=name,
             states=tuple(states),

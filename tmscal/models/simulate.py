@@ -33,7 +33,7 @@ import numpy as np
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached, symbols
 from tmscal.models.linearise import linearise
-from tmscal.models.protocol import Model
+from tmscal.models.protocol import Model, casadi_name
 from tmscal.results import SolveResult
 
 RK4_REAL_LIMIT = 2.785
@@ -190,7 +190,7 @@ def step_function(model: Model, dt: float, substeps: int, *, jit: bool = False) 
     def build():
         x, u, d, p = symbols(model)
         return ca.Function(
-            f"{model.name}_step", [x, u, d, p], [_rk4(model, x, u, d, p, dt, substeps)],
+            casadi_name(model.name, "step"), [x, u, d, p], [_rk4(model, x, u, d, p, dt, substeps)],
             ["x", "u", "d", "p"], ["x_next"], _fn_options(x, jit),
         )
 
@@ -211,7 +211,7 @@ def _rk4_chunk(model: Model, dt: float, substeps: int, chunk: int, jit: bool) ->
         acc = sample.mapaccum("acc", chunk, [0], [0])
         x0, U, D = ca.MX.sym("x0", model.nx), ca.MX.sym("U", model.nu, chunk), ca.MX.sym("D", model.nd, chunk)
         P = ca.MX.sym("p", len(model.params))
-        return ca.Function(f"{model.name}_rk4_chunk", [x0, U, D, P], acc(x0, U, D, ca.repmat(P, 1, chunk)))
+        return ca.Function(casadi_name(model.name, "rk4_chunk"), [x0, U, D, P], acc(x0, U, D, ca.repmat(P, 1, chunk)))
 
     return cached(("rk4chunk", dt, substeps, chunk, jit), model, build)
 
@@ -222,7 +222,7 @@ def _cvodes_interval(model: Model, dt: float) -> ca.Function:
     def build():
         x, u, d, p = symbols(model)
         dae = {"x": x, "p": ca.vertcat(u, d, p), "ode": model.f(x, u, d, p)}
-        return ca.integrator(f"{model.name}_cvodes", "cvodes", dae, 0.0, dt, dict(CVODES_OPTIONS))
+        return ca.integrator(casadi_name(model.name, "cvodes"), "cvodes", dae, 0.0, dt, dict(CVODES_OPTIONS))
 
     return cached(("cvodes", dt), model, build)
 
@@ -237,7 +237,7 @@ def _cvodes_chunk(model: Model, dt: float, chunk: int) -> ca.Function:
         xk, ud = ca.MX.sym("x", model.nx), ca.MX.sym("ud", model.nu + model.nd + len(model.params))
         sample = ca.Function("sample", [xk, ud], [one(x0=xk, p=ud)["xf"]])
         X = sample.mapaccum("acc", chunk, [0], [0])(x0, ca.vertcat(U, D, ca.repmat(P, 1, chunk)))
-        return ca.Function(f"{model.name}_cvodes_chunk", [x0, U, D, P], [X])
+        return ca.Function(casadi_name(model.name, "cvodes_chunk"), [x0, U, D, P], [X])
 
     return cached(("cvodeschunk", dt, chunk), model, build)
 

@@ -9,8 +9,10 @@ the file (and the column and row where there is one).
 
 from __future__ import annotations
 
+import codecs
 import re
 from dataclasses import dataclass, field
+from typing import Callable
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +46,9 @@ class RawSource:
         The 1-based line (or sample) number of row 0 of :attr:`columns`, for messages.
     options : dict
         What the reader detected (separator, decimal mark, unit row, ...), for provenance.
+    line_of : callable or None
+        ``i -> the file's line number of row i`` where rows are not lines one to one (blank lines
+        skipped); None when row ``i`` is line ``first_row + i``. Use :meth:`row`.
     """
 
     path: Path
@@ -55,6 +60,11 @@ class RawSource:
     units: dict[str, str] = field(default_factory=dict)
     first_row: int = 1
     options: dict = field(default_factory=dict)
+    line_of: Callable[[int], int] | None = None
+
+    def row(self, i: int) -> int:
+        """The 1-based line (or sample) number of row ``i`` of :attr:`columns`, for messages."""
+        return self.line_of(int(i)) if self.line_of is not None else self.first_row + int(i)
 
     @property
     def n_rows(self) -> int:
@@ -89,35 +99,136 @@ def names_and_units(headers: list[str], path: Path) -> tuple[list[str], dict[str
     return names, units, raw
 
 
-TEXT_SAMPLE_BYTES = 1 << 16
+HEAD_BYTES = 1 << 20
+"""Bytes read to tell text from binary and to choose the encoding."""
+MAX_LINE_CHARS = 16 << 20
+"""The longest line (one sample) a text reader accepts; a longer one is refused with its row."""
+
+_BOMS = (  # longest first: UTF-32 LE starts like UTF-16 LE
+    (b"\xff\xfe\x00\x00", "utf-32"), (b"\x00\x00\xfe\xff", "utf-32"),
+    (b"\xef\xbb\xbf", "utf-8-sig"), (b"\xff\xfe", "utf-16"), (b"\xfe\xff", "utf-16"),
+)
 
 
-def text_head(path: Path) -> tuple[str, str, bool]:
-    """The decoded start of a text file, its encoding, and whether that is the whole file.
+@dataclass
+class TextHead:
+    """The start of a text file, read line by line.
+
+    Attributes
+    ----------
+    lines : list of str
+        The first non-blank lines (without line ends), at most as many as asked for.
+    encoding : str
+        ``utf-8-sig``, ``utf-16``, ``utf-32`` or ``cp1252``.
+    n_blank : int
+        Blank lines before the first of :attr:`lines`.
+    whole : bool
+        Whether :attr:`lines` are all the file's non-blank lines.
+    longest : int
+        The longest of :attr:`lines`, in characters.
+    """
+
+    lines: list[str]
+    encoding: str
+    n_blank: int
+    whole: bool
+    longest: int
+
+
+def detect_encoding(path: Path) -> str:
+    """The encoding of a text file: a byte-order mark's, else UTF-8, else Windows-1252.
 
     Raises
     ------
     DataError
-        The file is empty or holds binary data.
+        The file is empty, holds binary data, or is UTF-16/32 without a byte-order mark.
     """
     with open(path, "rb") as fh:
-        head = fh.read(TEXT_SAMPLE_BYTES)
-        whole = not fh.read(1)
+        head = fh.read(HEAD_BYTES)
     if not head.strip():
         raise DataError("the file is empty", file=path)
+    for bom, encoding in _BOMS:
+        if head.startswith(bom):
+            return encoding
     nul = head.find(b"\0")
-    controls = sum(head.count(bytes([c])) for c in range(32) if c not in (9, 10, 13))
-    if nul >= 0 or controls > len(head) // 100:
-        at = nul if nul >= 0 else next(i for i, b in enumerate(head) if b < 32 and b not in (9, 10, 13))
+    if nul >= 0:
+        even, odd = head[0::2], head[1::2]
+        if min(even.count(0) / max(len(even), 1), odd.count(0) / max(len(odd), 1)) < 0.05 < max(
+                even.count(0) / max(len(even), 1), odd.count(0) / max(len(odd), 1)):
+            raise DataError(
+                "looks like UTF-16 text without a byte-order mark; save it as UTF-8 (or UTF-16 with a BOM)", file=path
+            )
+        raise DataError(f"not a text file: binary data at byte {nul}; expected text with one sample per line", file=path)
+    controls = sum(head.count(bytes([c])) for c in range(32) if c not in (9, 10, 12, 13))
+    if controls > len(head) // 100:
+        at = next(i for i, b in enumerate(head) if b < 32 and b not in (9, 10, 12, 13))
         raise DataError(f"not a text file: binary data at byte {at}; expected text with one sample per line", file=path)
+    # a multi-byte character may be cut at the sample's end: decode incrementally, not finally
     for encoding in ("utf-8-sig", "cp1252"):
         try:
-            # a multi-byte character may be cut at the sample's end; drop a partial last line
-            text = head.decode(encoding) if whole else head[: head.rfind(b"\n") + 1].decode(encoding)
-            return text, encoding, whole
+            codecs.getincrementaldecoder(encoding)().decode(head, final=len(head) < HEAD_BYTES)
+            return encoding
         except UnicodeDecodeError:
             continue
     raise DataError("not a text file: the bytes are neither UTF-8 nor Windows-1252 text", file=path)
+
+
+def text_head(path: Path, n_lines: int) -> TextHead:
+    """The first ``n_lines`` non-blank lines of a text file, read line by line (a wide file's
+    header may be longer than any fixed number of bytes).
+
+    Raises
+    ------
+    DataError
+        Empty, binary, an undecodable byte, or a line longer than :data:`MAX_LINE_CHARS`.
+    """
+    encoding = detect_encoding(path)
+    lines, n_blank, longest, whole = [], 0, 0, True
+    try:
+        with open(path, encoding=encoding, newline=None) as fh:
+            number = 0
+            while True:
+                line = fh.readline(MAX_LINE_CHARS + 1)
+                if not line:
+                    break
+                number += 1
+                if len(line) > MAX_LINE_CHARS:
+                    raise DataError(
+                        f"line {number} is longer than {MAX_LINE_CHARS >> 20} Mi characters; expected one sample per line",
+                        file=path, row=number,
+                    )
+                if not line.strip():
+                    if not lines:
+                        n_blank += 1
+                    continue
+                if len(lines) == n_lines:
+                    whole = False
+                    break
+                text = line.rstrip("\r\n")
+                lines.append(text)
+                longest = max(longest, len(text))
+    except UnicodeDecodeError as exc:
+        raise DataError(f"not {encoding} text: {exc.reason} at a byte after the first {HEAD_BYTES >> 20} MiB", file=path) from None
+    if not lines:
+        raise DataError("the file is empty", file=path)
+    return TextHead(lines, encoding, n_blank, whole, longest)
+
+
+def line_numbers(path: Path, encoding: str, skip: int) -> Callable[[int], int]:
+    """A function ``i -> the line number of data row i``, where data rows are the non-blank lines
+    after the first ``skip`` lines. It reads the file only when called (in error paths)."""
+
+    def line_of(i: int) -> int:
+        seen = -1
+        with open(path, encoding=encoding, errors="replace", newline=None) as fh:
+            for number, line in enumerate(iter(lambda: fh.readline(MAX_LINE_CHARS + 1), ""), start=1):
+                if number > skip and line.strip():
+                    seen += 1
+                    if seen == i:
+                        return number
+        return skip + i + 1
+
+    return line_of
 
 
 def read_source(path, *, columns=None, text_columns=(), sep=None, decimal=None, dat_columns=None) -> RawSource:

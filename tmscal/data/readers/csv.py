@@ -2,10 +2,17 @@
 optional unit row (GT-SUITE style) or units in brackets (``T_out [degC]``).
 
 The separator, the decimal mark and the unit row are detected from the file's first lines
-(``sep`` and ``decimal`` override the detection). The numbers are parsed by pyarrow's
-multi-threaded CSV reader; when it refuses a column (padded or otherwise unusual numbers),
-that column is re-read as text and converted by pandas, which either succeeds or names the
+(``sep`` and ``decimal`` override the detection), read line by line, so a header of any width
+is seen whole. The file is then streamed through pyarrow's CSV reader in blocks, each block
+converted to numbers as it comes, so memory holds the result and one block, never the file.
+When pyarrow refuses a column (padded or otherwise unusual numbers), the file is streamed
+again with the columns as text, converted by pandas, which either succeeds or names the
 first cell that is not a number.
+
+One decimal mark per file: in a file whose mark is ``,``, a cell holding ``.`` (``1.500``:
+one and a half, or fifteen hundred?) is refused with its row, and in a file whose mark is
+``.``, a cell holding ``,`` is not a number. Encodings: UTF-8 (with or without a byte-order
+mark), UTF-16 and UTF-32 with a byte-order mark, else Windows-1252.
 """
 
 from __future__ import annotations
@@ -19,13 +26,15 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from tmscal.data.readers import RawSource, names_and_units, text_head
+from tmscal.data.readers import MAX_LINE_CHARS, RawSource, line_numbers, names_and_units, text_head
 from tmscal.data.units import UNITS
 from tmscal.errors import ConfigError, DataError
 
 SEPARATORS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "\\t": "\t"}
 DECIMALS = (".", ",")
 SNIFF_LINES = 50
+BLOCK_BYTES = 16 << 20
+"""pyarrow's block: the unit streamed and converted at a time (and the longest row it takes)."""
 NULL_VALUES = frozenset(pacsv.ConvertOptions().null_values)
 _NUMBER = re.compile(r"^[+-]?(\d+([.,]\d*)?|[.,]\d+)([eE][+-]?\d+)?$")
 _DECIMAL_COMMA = re.compile(r"^[+-]?\d*,\d+([eE][+-]?\d+)?$")
@@ -88,12 +97,8 @@ def read(path: Path, *, columns=None, text_columns=(), sep=None, decimal=None) -
         sampled cell is a number, else object (str).
     """
     sep, decimal = _check_options(sep, decimal)
-    text, encoding, whole = text_head(path)
-    all_lines = text.splitlines()
-    n_blank = next((i for i, line in enumerate(all_lines) if line.strip()), None)
-    if n_blank is None:
-        raise DataError(f"no line break in the first {len(text)} characters; expected one sample per line", file=path)
-    lines = [line for line in all_lines[n_blank:] if line.strip()][: SNIFF_LINES + 2]
+    head = text_head(path, SNIFF_LINES + 2)
+    lines, n_blank, whole = head.lines, head.n_blank, head.whole
     sep = sep or detect_separator(lines)
     headers = _fields(lines[0].lstrip("\ufeff"), sep)
     body = [_fields(line, sep) for line in lines[1:]]
@@ -123,47 +128,121 @@ def read(path: Path, *, columns=None, text_columns=(), sep=None, decimal=None) -
                 )
             units[name] = unit
     skip = n_blank + 1 + (unit_row is not None)
-    first_row = skip + 1
+    line_of = line_numbers(path, head.encoding, skip)
     wanted = names if columns is None else [n for n in dict.fromkeys(columns) if n in raw]
     sample = {n: [row[i] for row in data if i < len(row)] for i, n in enumerate(names)}
     text_cols = {
         n for n in wanted if n in text_columns and not all(_is_number(f.replace(decimal, ".")) or not f for f in sample[n])
     }
-
-    def arrow_read(types) -> dict[str, pa.ChunkedArray]:
-        table = pacsv.read_csv(
-            path,
-            read_options=pacsv.ReadOptions(column_names=headers, skip_rows=skip, encoding=_arrow_encoding(encoding)),
-            parse_options=pacsv.ParseOptions(delimiter=sep),
-            convert_options=pacsv.ConvertOptions(
-                include_columns=[raw[n] for n in wanted],
-                column_types={raw[n]: types(n) for n in wanted},
-                decimal_point=decimal,
-                strings_can_be_null=True,
-            ),
-        )
-        return {n: table.column(raw[n]) for n in wanted}
-
+    stream = _Stream(path, headers, raw, wanted, sep, decimal, skip, head.encoding, head.longest, line_of)
     try:
-        out = _to_numpy(arrow_read(lambda n: pa.string() if n in text_cols else pa.float64()))
-    except pa.ArrowInvalid as exc:
-        if "conversion error" not in str(exc):
-            raise _parse_error(path, exc, headers, sep, skip, encoding) from None
-        out = _to_numpy(arrow_read(lambda n: pa.string()))
+        out = stream.read(lambda n: pa.string() if n in text_cols else pa.float64(), convert=None)
+    except _ConversionError:
+        out = stream.read(lambda n: pa.string(), convert=lambda n, cells, row0: cells if n in text_columns else
+                          numbers_from_text(cells, decimal, path, n, lambda i: line_of(row0 + i)))
         for n in wanted:
             if n in text_columns:
                 try:
-                    out[n] = numbers_from_text(out[n], decimal, path, n, first_row)
+                    out[n] = numbers_from_text(out[n], decimal, path, n, line_of)
                 except DataError:
                     pass  # text it may be: timestamps or case labels
-            else:
-                out[n] = numbers_from_text(out[n], decimal, path, n, first_row)
     if not out or len(next(iter(out.values()))) == 0:
-        raise DataError("the file has a header row but no data rows", file=path, row=first_row)
+        raise DataError("the file has a header row but no data rows", file=path, row=skip + 1)
     return RawSource(
-        path=path, format="csv", names=names, columns=out, units=units, first_row=first_row,
-        options={"sep": sep, "decimal": decimal, "unit_row": unit_row is not None, "encoding": encoding},
+        path=path, format="csv", names=names, columns=out, units=units, first_row=skip + 1,
+        options={"sep": sep, "decimal": decimal, "unit_row": unit_row is not None, "encoding": head.encoding},
+        line_of=line_of,
     )
+
+
+class _ConversionError(Exception):
+    """pyarrow refused to convert a cell: read again as text."""
+
+
+class _Stream:
+    """The file's data rows, streamed block by block through pyarrow."""
+
+    def __init__(self, path, headers, raw, wanted, sep, decimal, skip, encoding, longest, line_of):
+        self.path, self.headers, self.raw, self.wanted = path, headers, raw, wanted
+        self.sep, self.decimal, self.skip, self.encoding, self.line_of = sep, decimal, skip, encoding, line_of
+        # a block must hold a whole row; rows far longer than the sampled ones are refused below
+        self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))
+
+    def read(self, types, convert) -> dict[str, np.ndarray]:
+        """Every wanted column as numpy: ``convert(name, text cells, first row index)`` per block
+        when given, else pyarrow's own conversion (:class:`_ConversionError` if it refuses)."""
+        chunks: dict[str, list[np.ndarray]] = {n: [] for n in self.wanted}
+        try:
+            reader = pacsv.open_csv(
+                self.path,
+                read_options=pacsv.ReadOptions(column_names=self.headers, skip_rows=self.skip,
+                                               encoding=_arrow_encoding(self.encoding), block_size=self.block),
+                parse_options=pacsv.ParseOptions(delimiter=self.sep),
+                convert_options=pacsv.ConvertOptions(
+                    include_columns=[self.raw[n] for n in self.wanted],
+                    column_types={self.raw[n]: types(n) for n in self.wanted},
+                    decimal_point=self.decimal,
+                    strings_can_be_null=True,
+                ),
+            )
+            n_rows = 0
+            while True:
+                try:
+                    batch = reader.read_next_batch()
+                except StopIteration:
+                    break
+                for n in self.wanted:
+                    cells = batch.column(self.raw[n]).to_numpy(zero_copy_only=False)
+                    chunks[n].append(cells if convert is None else convert(n, cells, n_rows))
+                n_rows += batch.num_rows
+        except pa.ArrowInvalid as exc:
+            if "conversion error" in str(exc) and convert is None:
+                raise _ConversionError from None
+            raise self._parse_error(exc) from None
+        except UnicodeDecodeError as exc:
+            raise DataError(f"not {self.encoding} text: {exc.reason}", file=self.path) from None
+        return {n: _concatenate(chunks.pop(n)) for n in list(chunks)}
+
+    def _parse_error(self, exc: Exception) -> DataError:
+        """A :class:`DataError` at the first line that is too long or whose field count differs
+        from the header's; memory stays bounded however long the line."""
+        with open(self.path, encoding=self.encoding, errors="replace", newline=None) as fh:
+            number = 0
+            while True:
+                line = fh.readline(MAX_LINE_CHARS + 1)
+                if not line:
+                    break
+                number += 1
+                if len(line) > MAX_LINE_CHARS or (len(line) >= self.block and number > self.skip):
+                    return DataError(
+                        f"the line is longer than {min(MAX_LINE_CHARS, self.block) >> 20} Mi characters, far longer than "
+                        f"the rows before it; expected one sample per line", file=self.path, row=number,
+                    )
+                if number <= self.skip or not line.strip():
+                    continue
+                row = _fields(line.rstrip("\r\n"), self.sep)
+                if len(row) != len(self.headers):
+                    return DataError(
+                        f"expected {len(self.headers)} fields as in the header, found {len(row)}", file=self.path,
+                        row=number,
+                    )
+        return DataError(f"cannot parse as CSV: {str(exc).splitlines()[0]}", file=self.path)
+
+
+def _concatenate(chunks: list[np.ndarray]) -> np.ndarray:
+    """One array from a column's blocks, each block released as soon as it is copied."""
+    if len(chunks) == 1:
+        return chunks.pop()
+    if not chunks:
+        return np.zeros(0)
+    dtype = np.result_type(*chunks) if all(c.dtype.kind != "O" for c in chunks) else object
+    out = np.empty(sum(len(c) for c in chunks), dtype=dtype)
+    at = 0
+    while chunks:
+        c = chunks.pop(0)
+        out[at:at + len(c)] = c
+        at += len(c)
+    return out
 
 
 def _unit_row(fields: list[str]) -> list[str] | None:
@@ -183,38 +262,23 @@ def _arrow_encoding(encoding: str) -> str:
     return "utf8" if encoding.startswith("utf-8") else encoding
 
 
-def _to_numpy(chunked: dict[str, pa.ChunkedArray]) -> dict[str, np.ndarray]:
-    """Columns as numpy, each arrow column released as soon as it is converted (peak memory)."""
-    pool = pa.default_memory_pool()
-    out = {}
-    for n in list(chunked):
-        out[n] = chunked.pop(n).to_numpy()
-        pool.release_unused()
-    return out
-
-
-def numbers_from_text(cells: np.ndarray, decimal: str, path: Path, column: str, first_row: int) -> np.ndarray:
-    """Convert text cells to float64; :class:`DataError` at the first cell that is not a number."""
+def numbers_from_text(cells: np.ndarray, decimal: str, path: Path, column: str, row_of) -> np.ndarray:
+    """Convert text cells to float64 with one decimal mark; :class:`DataError` at the first cell
+    that is not a number, or that holds the other mark (``row_of(i)``: cell ``i``'s line)."""
     s = pd.Series(cells, dtype="string").str.strip()
+    empty = s.isna() | (s == "") | s.isin(NULL_VALUES)
+    other = "." if decimal == "," else ","
+    ambiguous = np.flatnonzero(s.str.contains(other, regex=False).fillna(False).to_numpy() & ~empty.to_numpy())
     if decimal != ".":
         s = s.str.replace(decimal, ".", regex=False)
-    empty = s.isna() | (s == "") | s.isin(NULL_VALUES)
     values = pd.to_numeric(s.mask(empty), errors="coerce")
     bad = np.flatnonzero(values.isna().to_numpy() & ~empty.to_numpy())
-    if bad.size:
-        i = int(bad[0])
-        raise DataError(f"expected a number, found {cells[i]!r}", file=path, column=column, row=first_row + i)
+    first = min(int(bad[0]) if bad.size else len(cells), int(ambiguous[0]) if ambiguous.size else len(cells))
+    if first < len(cells):
+        if ambiguous.size and first == int(ambiguous[0]):
+            what = (f"ambiguous decimal mark: {cells[first]!r} holds '{other}', but this file writes decimals with "
+                    f"'{decimal}'; one mark per file (pass --decimal '{other}' if '{other}' is the file's mark)")
+        else:
+            what = f"expected a number, found {cells[first]!r}"
+        raise DataError(what, file=path, column=column, row=row_of(first))
     return values.to_numpy(dtype=float, na_value=np.nan)
-
-
-def _parse_error(path: Path, exc: Exception, headers: list[str], sep: str, skip: int, encoding: str) -> DataError:
-    """A :class:`DataError` at the first line whose field count differs from the header's."""
-    with open(path, encoding=encoding, errors="replace", newline="") as fh:
-        reader = _csv.reader(fh, delimiter=sep)
-        for row in reader:
-            if reader.line_num > skip and row and len(row) != len(headers):
-                return DataError(
-                    f"expected {len(headers)} fields as in the header, found {len(row)}", file=path,
-                    row=reader.line_num,
-                )
-    return DataError(f"cannot parse as CSV: {exc}", file=path)

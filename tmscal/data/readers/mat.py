@@ -37,7 +37,8 @@ def read(path: Path, *, columns=None) -> RawSource:
         raise DataError(f"not a MATLAB .mat file ({exc})", file=path) from None
     variables, kinds = _read_hdf5(path) if major == 2 else _read_v5(path)
     if not variables:
-        raise DataError("no numeric data: the file holds no numeric variable", file=path)
+        found = "; ".join(f"{n} is {k}" for n, k in list(kinds.items())[:5])
+        raise DataError("no numeric data: the file holds no numeric vector" + (f" ({found})" if found else ""), file=path)
     names = list(kinds)
     wanted = [n for n in names if kinds[n] == "vector"] if columns is None else [n for n in dict.fromkeys(columns) if n in kinds]
     out, length = {}, None
@@ -58,6 +59,8 @@ def read(path: Path, *, columns=None) -> RawSource:
 def _kind(a: np.ndarray, numeric: bool) -> str:
     if not numeric:
         return "not numeric"
+    if a.size == 0:
+        return "empty (0 samples)"
     if a.ndim == 0 or a.size == 1:
         return "a scalar"
     if sum(d > 1 for d in a.shape) > 1:
@@ -96,10 +99,14 @@ def _read_hdf5(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
                 if not isinstance(obj, h5py.Dataset):
                     kinds[name] = f"a MATLAB {cls or 'group'}"
                     continue
-                a = obj[()]
+                try:
+                    a = obj[()]
+                except (OSError, ValueError, TypeError) as exc:
+                    kinds[name] = f"unreadable ({exc})"
+                    continue
                 kinds[name] = _kind(np.asarray(a), cls in _NUMERIC_CLASSES and np.asarray(a).dtype.kind in "fiub")
                 if kinds[name] == "vector":
                     variables[name] = np.asarray(a).reshape(-1).astype(float)
-    except OSError as exc:
+    except (OSError, ValueError, KeyError, RuntimeError) as exc:
         raise DataError(f"cannot read the MATLAB 7.3 (HDF5) file ({exc})", file=path) from None
     return variables, kinds

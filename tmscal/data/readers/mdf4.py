@@ -8,6 +8,9 @@ others.
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +38,15 @@ def read(path: Path, *, columns=None) -> RawSource:
 
     if path.stat().st_size == 0:
         raise DataError("the file is empty", file=path)
-    try:
-        mdf = MDF(path)
-    except Exception as exc:  # asammdf raises MdfException and others on a damaged file
-        raise DataError(f"not a readable MDF file ({exc})", file=path) from None
+    mdf, failure = None, None
+    with _quiet_asammdf_destructors():
+        try:
+            mdf = MDF(path)
+        except Exception as exc:  # asammdf raises MdfException and others on a damaged file
+            failure = "no MDF identification block at its start" if "is not a valid MDF file" in str(exc) else str(exc)
+        gc.collect()  # the half-built MDF object dies here, inside the filter
+    if mdf is None:
+        raise DataError(f"not a readable MDF file ({failure})", file=path)
     try:
         where = {}
         for g, group in enumerate(mdf.groups):
@@ -63,6 +71,35 @@ def read(path: Path, *, columns=None) -> RawSource:
             groups[n] = g
             if sig.unit:
                 units[n] = sig.unit
+    except DataError:
+        raise
+    except Exception as exc:  # a damaged channel or data block found while reading it
+        raise DataError(f"cannot read the MDF file's data ({type(exc).__name__}: {exc})", file=path) from None
     finally:
-        mdf.close()
+        with _quiet_asammdf_destructors():
+            mdf.close()
     return RawSource(path=path, format="mdf4", names=list(where), signals=signals, groups=groups, units=units)
+
+
+@contextlib.contextmanager
+def _quiet_asammdf_destructors():
+    """Within it, an exception in an asammdf object's ``__del__`` is not printed.
+
+    A damaged file makes ``MDF(path)`` fail half-way through building its object; that
+    object's ``__del__`` then fails too (on attributes it never set) and Python prints
+    "Exception ignored in ... __del__" with a traceback. The file was closed by asammdf's own
+    clean-up; the message is noise, so it is dropped. Any other unraisable exception is
+    reported as usual.
+    """
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if getattr(unraisable.object, "__module__", "").startswith("asammdf"):
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        yield
+    finally:
+        sys.unraisablehook = previous
