@@ -273,11 +273,15 @@ def start_run(command: str, *, name: str, out_root: str | Path = "reports", reci
     parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(parent)
     tmp = parent / f".{started}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
-    (tmp / "artifacts").mkdir(parents=True)
-    (tmp / OWNER_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
     run = Run(command=command, name=name, out_root=Path(out_root), recipe=recipe, dataset=dataset, seed=seed,
               started=started, t0=time.perf_counter(), tmp_dir=tmp, created=created)
-    interrupt.step(f"start run {name}")
+    try:
+        (tmp / "artifacts").mkdir(parents=True)
+        (tmp / OWNER_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+        interrupt.step(f"start run {name}")
+    except BaseException:
+        run.abandon()
+        raise
     return run
 
 

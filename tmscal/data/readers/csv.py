@@ -41,7 +41,14 @@ _DECIMAL_COMMA = re.compile(r"^[+-]?\d*,\d+([eE][+-]?\d+)?$")
 
 
 def _fields(line: str, sep: str) -> list[str]:
-    return [f.strip() for f in next(_csv.reader([line], delimiter=sep), [])]
+    """A line's fields (quotes as in CSV), stripped; a field may be as long as a line may be."""
+    if '"' not in line:
+        return [f.strip() for f in line.split(sep)] if line else []
+    limit = _csv.field_size_limit(MAX_LINE_CHARS)
+    try:
+        return [f.strip() for f in next(_csv.reader([line], delimiter=sep), [])]
+    finally:
+        _csv.field_size_limit(limit)
 
 
 def _is_number(field: str) -> bool:

@@ -59,10 +59,11 @@ def read(path: Path, *, names=None, columns=None) -> RawSource:
         raise DataError(
             f"the file has {df.shape[1]} columns but the channel map names {len(names)} ({', '.join(names)})", file=path
         )
-    short = np.flatnonzero(df.isna().to_numpy().any(axis=1))
+    empty = (df.isna() | (df == "")).to_numpy()  # whitespace cannot make an empty cell: a short row does
+    short = np.flatnonzero(empty.any(axis=1))
     if short.size:
         i = int(short[0])
-        found = int(df.iloc[i].notna().sum())
+        found = int((~empty[i]).sum())
         raise DataError(f"expected {len(names)} fields, found {found}", file=path, row=line_of(i))
     wanted = list(names) if columns is None else [n for n in dict.fromkeys(columns) if n in names]
     out = {n: numbers_from_text(df[names.index(n)].to_numpy(), ".", path, n, line_of) for n in wanted}

@@ -1,0 +1,187 @@
+"""Issue 11, runs: names that become paths, exit codes, signals at seeded steps (the test hook
+``TMSCAL_TEST_SIGNAL``), concurrent runs and writers; nothing partial is ever left."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tmscal.cli.main import run
+from tmscal.data import store
+from tmscal.errors import ConfigError
+from tmscal.paths import check_name, repo_root
+from tmscal.runs import OWNER_FILE, start_run
+
+RECIPES = repo_root() / "recipes"
+
+
+@pytest.fixture
+def work(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def leftovers(root) -> list:
+    return [p for p in root.rglob("*") if p.name.endswith((".tmp", ".lock")) or "~" in p.name]
+
+
+def csv(work, name="a.csv", n=20):
+    path = work / name
+    path.write_text("t,x [degC]\n" + "".join(f"{i},{20 + 0.1 * i}\n" for i in range(n)))
+    return path
+
+
+def digest(directory: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(directory.rglob("*")):
+        if p.is_file():
+            h.update(p.name.encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+# -- names --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["bev", "bev-700", "run_07.b", "Prüfstand+2", "1"])
+def test_names_allowed(name):
+    assert check_name(name) == name
+
+
+@pytest.mark.parametrize("name", ["", ".", "..", ".hidden", "a/b", "a\\b", "a b", "-x", "x\n", "a" * 101, "$(rm)", None])
+def test_names_refused(name):
+    with pytest.raises(ConfigError, match="is not allowed"):
+        check_name(name, "dataset name")
+
+
+@pytest.mark.parametrize("stem", ["..", "."])
+def test_a_recipe_named_dots_writes_nothing_outside_out(work, capsys, stem):
+    recipe = work / f"{stem}.toml"
+    recipe.write_text((RECIPES / "demo-pi.toml").read_text())
+    out = work / "sub" / "reports"
+    assert run(["validate", str(recipe), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "the recipe's name (its file stem)" in err and "is not allowed" in err
+    assert sorted(p.name for p in work.iterdir()) == [recipe.name]
+
+
+# -- exit codes ---------------------------------------------------------------------------------
+
+
+def test_an_unexpected_exception_is_an_internal_error_exit_5(work, capsys, monkeypatch):
+    import tmscal.data.store as st
+
+    monkeypatch.setattr(st, "list_datasets", lambda *a, **k: 1 / 0)
+    assert run(["datasets", "list"]) == 5
+    err = capsys.readouterr().err
+    assert err.startswith("internal error (a bug in tmscal): ZeroDivisionError") and "--debug" in err
+
+
+def test_an_out_that_is_a_file_is_exit_2_naming_it(work, capsys):
+    (work / "reports").write_text("not a directory")
+    assert run(["ingest", str(csv(work)), "--dataset", "d", "--store", str(work / "store"), "--out", "reports", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: reports") and "Not a directory" in err
+    assert store.locate("d", work / "store") is None and not leftovers(work)
+
+
+# -- signals at seeded steps --------------------------------------------------------------------
+
+
+def interrupted(work, capsys, monkeypatch, signal_at: str, argv: list[str]) -> tuple[int, str]:
+    monkeypatch.setenv("TMSCAL_TEST_SIGNAL", signal_at)
+    code = run(argv)
+    monkeypatch.delenv("TMSCAL_TEST_SIGNAL")
+    err = capsys.readouterr().err
+    assert not leftovers(work), leftovers(work)
+    return code, err
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 5])  # start run, reading sources, stage, commit dataset, commit run
+@pytest.mark.parametrize("sig, code", [("TERM", 143), ("INT", 130)])
+def test_ingest_stopped_at_every_step_leaves_nothing(work, capsys, monkeypatch, k, sig, code):
+    argv = ["ingest", str(csv(work)), "--dataset", "d", "--store", str(work / "store"), "--out", str(work / "reports"), "--quiet"]
+    got, err = interrupted(work, capsys, monkeypatch, f"{sig}@{k}", argv)
+    assert (got, err) == (code, "interrupted\n")
+    assert not (work / "store").exists() and not (work / "reports").exists()
+
+
+@pytest.mark.parametrize("k", [2, 3, 4, 5])  # one case simulated, stage, commit dataset, commit run
+def test_datasets_make_over_an_existing_dataset_stopped_keeps_the_old_one(work, capsys, monkeypatch, k):
+    base = ["datasets", "make", "bev", "--cases", "1", "--dataset", "b", "--store", str(work / "store"),
+            "--out", str(work / "reports"), "--quiet"]
+    assert run(base) == 0
+    before = digest(work / "store" / "b")
+    runs_before = sorted((work / "reports" / "datasets-make-b").iterdir())
+    got, err = interrupted(work, capsys, monkeypatch, f"TERM@{k}", [*base[:-1], "--seed", "5", "--force", "--quiet"])
+    assert (got, err) == (143, "interrupted\n")
+    assert digest(work / "store" / "b") == before
+    assert sorted((work / "reports" / "datasets-make-b").iterdir()) == runs_before
+
+
+@pytest.mark.parametrize("at, sig, code", [("TERM@6", "TERM", 143), ("INT@12", "INT", 130)])  # in the λ sweep, in refinement
+def test_identify_stopped_mid_run_leaves_no_run_directory(work, capsys, monkeypatch, at, sig, code):
+    argv = ["identify", str(RECIPES / "daisy-heating-sindy.toml"), "--out", str(work / "reports"), "--quiet"]
+    got, err = interrupted(work, capsys, monkeypatch, at, argv)
+    assert (got, err) == (code, "interrupted\n")
+    assert not (work / "reports").exists()
+
+
+def test_a_real_sigterm_in_a_subprocess(work):
+    env = {**os.environ, "TMSCAL_TEST_SIGNAL": "TERM@2", "PYTHONPATH": str(repo_root())}
+    proc = subprocess.run([sys.executable, "-m", "tmscal", "ingest", str(csv(work)), "--dataset", "d",
+                           "--store", "store", "--out", "reports", "--quiet"], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert (proc.returncode, proc.stderr) == (143, "interrupted\n")
+    assert sorted(p.name for p in work.iterdir()) == ["a.csv"]
+
+
+# -- collisions ---------------------------------------------------------------------------------
+
+
+def test_two_runs_of_one_recipe_at_once_both_complete(work):
+    env = {**os.environ, "PYTHONPATH": str(repo_root())}
+    argv = [sys.executable, "-m", "tmscal", "validate", str(RECIPES / "demo-pi.toml"), "--out", "reports", "--quiet"]
+    procs = [subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    errs = [p.communicate(timeout=300)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    runs = [d for d in (work / "reports" / "demo-pi").iterdir() if d.name != "latest"]
+    assert len(runs) == 2 and all((d / "summary.json").is_file() for d in runs)
+    assert not leftovers(work)
+
+
+def test_a_second_writer_of_a_dataset_is_refused_naming_the_owner(work, capsys):
+    with store.writing("d", work / "store"):
+        assert run(["ingest", str(csv(work)), "--dataset", "d", "--store", str(work / "store"), "--out", "reports", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"dataset 'd' is being written by another process (pid {os.getpid()} on" in err
+    assert not (work / "reports").exists()
+    assert run(["ingest", str(csv(work)), "--dataset", "d", "--store", str(work / "store"), "--out", "reports", "--quiet"]) == 0
+
+
+def test_stale_locks_and_temporaries_of_a_killed_writer_are_cleared(work):
+    root = work / "store"
+    root.mkdir()
+    (root / ".d.lock").write_text(json.dumps({"pid": 999999, "host": "gone"}))  # its flock died with its process
+    (root / ".d~k1ll3d.tmp").mkdir()
+    dead = start_run("ingest", name="ingest-d", out_root=work / "reports")
+    (dead.tmp_dir / OWNER_FILE).write_text(json.dumps({"host": os.uname().nodename, "pid": 999999}))
+    assert run(["ingest", str(csv(work)), "--dataset", "d", "--store", str(root), "--out", "reports", "--quiet"]) == 0
+    assert store.load("d", root).table.shape == (20, 3)
+    assert not leftovers(work)
+
+
+def test_runs_of_the_same_second_get_distinct_directories(tmp_path):
+    # the timestamp is per second; the temporary name per process and call
+    runs = [start_run("x", name="r", out_root=tmp_path) for _ in range(3)]
+    assert len({r.tmp_dir for r in runs}) == 3
+    for r in runs:
+        r.started = runs[0].started
+    finals = [r.finish("ok") for r in runs]
+    assert [f.name for f in finals] == [runs[0].started, f"{runs[0].started}-1", f"{runs[0].started}-2"]
+    assert (tmp_path / "r" / "latest").resolve() == finals[-1].resolve()
