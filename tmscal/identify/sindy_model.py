@@ -460,8 +460,8 @@ class SindyModel(SignalNames):
                 output_coef=arrays["output_coef"], output_active=np.asarray(arrays["output_active"], dtype=bool),
                 rescales=rescales, meta=payload.get("meta", {}), **groups,
             )
-        except ArtifactError:
-            raise
+        except ArtifactError as e:
+            raise e if str(e).startswith(where) else ArtifactError(f"{where}: {e}") from None
         except (KeyError, TypeError, ValueError) as e:
             raise ArtifactError(f"{where}: {type(e).__name__}: {e}") from None
 
