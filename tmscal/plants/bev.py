@@ -75,12 +75,19 @@ FILL_T = 20.0
 """degC at which the coolant volumes are filled: each node holds the mass ``ρ(FILL_T)·V``."""
 SUBSTEPS = 2
 """RK4 sub-steps per 1 s sample for this plant (see the module notes on integration)."""
+COP_ETA = 0.45
+"""Share of the Carnot COP the refrigerant loop reaches (compressor, expansion and exchanger losses)."""
+COP_DT_COND = 15.0
+"""K by which the condenser runs above ambient."""
 
 TEMPERATURES = [f"T_{k}" for k in range(1, 9)]
 FLOWS = [f"m_{k}" for k in range(1, 9)]
 ACTUATORS = ["V1", "V2", "V3", "P_ED", "P_Bat"]
 DISTURBANCES = ["T_amb", "v", "I_bat", "P_trac"]
 POWERS = ["Pel_ED", "Pel_Bat"]
+CHILLER_POWER = "Pel_chil"
+"""The output pricing the chiller: its compressor's electrical power (kW), ``Q_chil / COP``
+(:func:`chiller_cop`). Not one of the logged :data:`POWERS`: datasets stay as they were."""
 DESCRIPTIONS = {
     "T_1": "battery pack (cell)", "T_2": "battery coolant outlet node", "T_3": "chiller coolant outlet",
     "T_4": "electric motor", "T_5": "inverter", "T_6": "charger / DC-DC", "T_7": "radiator coolant outlet",
@@ -94,6 +101,7 @@ DESCRIPTIONS = {
     "T_amb": "ambient temperature", "v": "vehicle speed", "I_bat": "battery current (discharge positive)",
     "P_trac": "traction (motor shaft) power, negative when regenerating",
     "Pel_ED": "ED pump electrical power", "Pel_Bat": "battery pump electrical power",
+    "Pel_chil": "chiller compressor electrical power (heat taken from the coolant over the COP)",
 }
 
 PLANT = {
@@ -195,6 +203,18 @@ def _vector(params: dict | None) -> np.ndarray:
     return np.array([merged[k] for k in PARAM_NAMES], dtype=float)
 
 
+def chiller_cop(T_evap, T_amb):
+    """COP of the refrigerant loop behind the chiller: a share of the Carnot COP.
+
+    ``COP = COP_ETA · (T_evap + 273.15) / (T_cond − T_evap)`` with the condenser at
+    ``T_cond = T_amb + COP_DT_COND``. At the nominal evaporator law (``T_evap = −12 + 0.5·T_amb``)
+    that is 2.8 at 35 degC ambient and 5.9 at −15 degC: heat costs more electricity when it is
+    hot outside. The condensing lift ``27 + 0.5·T_amb`` K stays positive over the ambients the
+    plant takes (−40…55 degC). Works on floats and CasADi symbols.
+    """
+    return COP_ETA * (T_evap + 273.15) / (T_amb + COP_DT_COND - T_evap)
+
+
 # --- the equations ---------------------------------------------------------------------------
 def _coolant_node(vol, Cm, T):
     """Mass (kg) and total heat capacity (J/K) of a coolant node of ``vol`` litres with metal ``Cm`` kJ/K."""
@@ -276,7 +296,9 @@ def _equations(x, u, d, p):
 
     # battery circuit from its coolant node: chiller group, then the pump
     chil = _Stream.from_node(s2 * mdot_B, T2)
-    Q_chil = C.chiller_heat(chil.C, P["UA_chil"], T2, P["Tevap_0"] + P["Tevap_amb"] * T_amb)
+    T_evap = P["Tevap_0"] + P["Tevap_amb"] * T_amb
+    Q_chil = C.chiller_heat(chil.C, P["UA_chil"], T2, T_evap)
+    pel_chil = ca.fmax(Q_chil, 0.0) / 1000.0 / chiller_cop(T_evap, T_amb)
     pump_B = _mix(_Stream.from_node(mdot_B, T3), s2, _Stream.from_node(mdot_B, T2))
 
     # coupling exchanger: share s3 of the ED flow (hot side) against the whole battery flow
@@ -309,7 +331,7 @@ def _equations(x, u, d, p):
         (u[3] - nE) / P["tau_P_ED"],
         (u[4] - nB) / P["tau_P_Bat"],
     )
-    y = ca.vertcat(x[0:8], *flows, pel_E, pel_B)
+    y = ca.vertcat(x[0:8], *flows, pel_E, pel_B, pel_chil)
     stored = (
         1000.0 * (P["C_bat"] * T1 + P["C_mot"] * T4 + P["C_inv"] * T5 + P["C_chg"] * T6)
         + sum(M * coolant.enthalpy(T) + 1000.0 * P[cm] * T for M, T, cm in ((M2, T2, "Cm_2"), (M3, T3, "Cm_3"), (M7, T7, "Cm_7"), (M8, T8, "Cm_8")))
@@ -341,7 +363,7 @@ def _signals():
     outputs = (
         *signals(TEMPERATURES, ["degC"] * 8),
         *signals(FLOWS, ["l/min"] * 8, [0.0] * 8),
-        *signals(POWERS, ["kW"] * 2, [0.0] * 2),
+        *signals([*POWERS, CHILLER_POWER], ["kW"] * 3, [0.0] * 3),
     )
     params = tuple(Signal(k, v[1]) for k, v in PLANT.items())
     return states, inputs, disturbances, outputs, params
@@ -395,7 +417,8 @@ def bev_model(params: dict | None = None) -> Model:
         States ``T_1..T_8`` (degC), ``V1_pos, V2_pos, V3_pos`` (1), ``n_ED, n_Bat`` (rpm);
         inputs ``V1 V2 V3 P_ED P_Bat``; disturbances ``T_amb`` (degC), ``v`` (km/h),
         ``I_bat`` (A), ``P_trac`` (kW); outputs ``T_1..T_8``, ``m_1..m_8`` (l/min),
-        ``Pel_ED, Pel_Bat`` (kW). The CasADi functions are shared by every call; only ``p``
+        ``Pel_ED, Pel_Bat`` (pump electrical power, kW) and ``Pel_chil`` (the chiller's
+        compressor power, kW: :func:`chiller_cop`). The CasADi functions are shared by every call; only ``p``
         differs.
     """
     return _model(params, energy=False)

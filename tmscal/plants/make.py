@@ -116,15 +116,54 @@ def _ripple(n_t: int, rng: np.random.Generator) -> np.ndarray:
     return r / np.max(np.abs(r))
 
 
+def drive_disturbances(T_amb: float, plant: dict, vehicle: dict, P_aux_kW: float, *, cycle: str = CYCLE,
+                       shift: int = 0, duration_s: float | None = None, dt: float = DT) -> np.ndarray:
+    """The BEV plant's disturbances over a drive cycle: ``[T_amb, v, I_bat, P_trac]`` per sample.
+
+    The one source of the loads for ``datasets make bev`` and for closed loops on the BEV plant.
+
+    Parameters
+    ----------
+    T_amb : float
+        Ambient temperature, degC, constant.
+    plant, vehicle : dict
+        BEV plant and vehicle parameters (the loss maps, pack resistance, road load).
+    P_aux_kW : float
+        Auxiliary electrical load (HVAC, 12 V net), kW.
+    cycle : str
+        A shipped drive cycle (:func:`tmscal.plants.cycles.load_cycle`), sampled at ``dt`` = 1 s.
+    shift : int
+        Rotate the cycle by this many samples (it starts and ends at standstill, so the rotation is continuous).
+    duration_s : float, optional
+        Keep the first ``duration_s`` s of the (rotated) cycle; default the whole cycle.
+
+    Returns
+    -------
+    ndarray, shape (n_t, 4)
+    """
+    if dt != DT:
+        raise ConfigError(f"drive cycles are sampled at {DT:g} s, got dt = {dt:g} s")
+    _, v_cycle = load_cycle(cycle)
+    if not 0 <= shift < len(v_cycle) - 1:
+        raise ConfigError(f"cycle shift must be in [0, {len(v_cycle) - 2}] samples, got {shift}")
+    v = np.r_[v_cycle[shift:-1], v_cycle[:shift + 1]] if shift else np.array(v_cycle)
+    loads = drive_loads(v, vehicle, plant, P_aux_kW, dt)
+    d = np.column_stack([np.full(len(v), float(T_amb)), v, loads["I_bat"], loads["P_trac"]])
+    if duration_s is None:
+        return d
+    n_t = int(round(duration_s / dt)) + 1
+    if not 2 <= n_t <= len(v):
+        raise ConfigError(f"cycle {cycle!r} lasts {(len(v) - 1) * dt:g} s; duration_s = {duration_s:g} s is outside (0, that]")
+    return d[:n_t]
+
+
 def _inputs(spec: CaseSpec, rng: np.random.Generator):
     n_t = DURATION_S + 1
     u = actuator_settings(BY_NAME[spec.configuration], n_t, rng, DT)
     _, v_cycle = load_cycle(CYCLE)
     shift = int(rng.integers(0, len(v_cycle) - 1))
-    v = np.r_[v_cycle[shift:-1], v_cycle[:shift + 1]] if shift else np.array(v_cycle)
     aux = float(rng.uniform(*P_AUX_KW))
-    loads = drive_loads(v, spec.vehicle, spec.plant, aux, DT)
-    d = np.column_stack([np.full(n_t, spec.T_amb), v, loads["I_bat"], loads["P_trac"]])
+    d = drive_disturbances(spec.T_amb, spec.plant, spec.vehicle, aux, shift=shift)
     return u, d, shift, aux
 
 
