@@ -139,7 +139,7 @@ def test_cli_makes_records_and_refuses_to_overwrite(tmp_path):
     assert json.loads((st / "mini" / "dataset.json").read_text())["content_sha256"] == meta["content_sha256"]
 
 
-@pytest.mark.parametrize("args", [["bev", "--ambients", "10,warm"], ["dyno"], ["bev", "--ambients", "80"]])
+@pytest.mark.parametrize("args", [["bev", "--ambients", "10,warm"], ["nosuch"], ["bev", "--ambients", "80"]])
 def test_cli_bad_options_exit_2_and_write_nothing(tmp_path, args, capsys):
     code = _cli(*args, "--store", str(tmp_path / "s"), "--out", str(tmp_path / "r"), "--quiet")
     assert code == 2

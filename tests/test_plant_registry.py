@@ -95,7 +95,7 @@ def test_cli_runs_a_registered_maker(toy, tmp_path, capsys):
 
 def test_unknown_plant_names_the_known_ones(capsys):
     assert run(["datasets", "make", "nosuch"]) == 2
-    assert "unknown plant 'nosuch'; datasets can be made from: bev" in capsys.readouterr().err
+    assert "unknown plant 'nosuch'; datasets can be made from: bev, dyno" in capsys.readouterr().err
 
 
 def test_library_form(toy):

@@ -29,9 +29,11 @@ from tmscal.models.protocol import Model
 PLANTS = {
     "thermal_mass": "tmscal.plants.thermal_mass:thermal_mass_model",
     "bev": "tmscal.plants.bev:bev_model",
+    "dyno": "tmscal.plants.dyno:dyno_model",
+    "dyno_greybox": "tmscal.plants.dyno:greybox_model",
 }
 
-MAKER_MODULES = ("tmscal.plants.bev_maker",)
+MAKER_MODULES = ("tmscal.plants.bev_maker", "tmscal.plants.dyno_maker")
 """Modules whose import registers a dataset maker (add yours here)."""
 
 RESERVED_OPTIONS = ("dataset", "jobs", "scheduler", "force", "store", "out", "quiet", "help")
