@@ -58,3 +58,64 @@ def make_dataset_run(maker, values: dict, *, dataset=None, jobs: int = 1, schedu
         console.print(f"dataset {safe(name)}: {ds.n_cases} cases, {len(ds.table)} samples, {len(ds.channels)} channels "
                       f"-> {safe(writer.target)}")
     return EXIT_OF_STATUS[status]
+
+
+def _click_option(o) -> click.Option:
+    if o.type is bool:
+        decl = f"{o.flag}/--no-{o.flag[2:]}" if o.default else o.flag
+        return click.Option([decl], is_flag=True if not o.default else None, default=bool(o.default), help=o.help)
+    if o.choices:
+        kind = click.Choice(list(o.choices))
+    elif o.type is int:
+        kind = click.IntRange(min=o.min, max=o.max) if (o.min, o.max) != (None, None) else click.INT
+    elif o.type is float:
+        kind = click.FloatRange(min=o.min, max=o.max) if (o.min, o.max) != (None, None) else click.FLOAT
+    else:
+        kind = click.STRING
+    return click.Option([o.flag], type=kind, default=o.default, show_default=o.default is not None, help=o.help)
+
+
+def _common_options() -> list[click.Option]:
+    return [
+        click.Option(["--dataset"], default=None, help="Name of the dataset (default: the plant's name)."),
+        click.Option(["--jobs", "-j"], type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes."),
+        click.Option(["--scheduler"], default=None, help="Address of a Dask scheduler to run jobs on."),
+        click.Option(["--force"], is_flag=True, default=False, help="Replace an existing dataset of that name."),
+        click.Option(["--store", "store_dir"], type=click.Path(path_type=Path), default=None,
+                     help="Dataset store directory (default $TMSCAL_STORE or ./datasets)."),
+        click.Option(["--out"], type=click.Path(path_type=Path), default=Path("reports"), show_default=True,
+                     help="Reports root directory."),
+        click.Option(["--quiet", "-q"], is_flag=True, default=False, help="No progress bars."),
+    ]
+
+
+def maker_command(maker) -> click.Command:
+    """The click command of one registered maker: its own options, then the shared ones."""
+    own = [o.name for o in maker.options]
+
+    def callback(**kw) -> int:
+        values = {k: kw.pop(k) for k in own}
+        return make_dataset_run(maker, values, **kw)
+
+    return click.Command(maker.plant, params=[*map(_click_option, maker.options), *_common_options()],
+                         callback=callback, help=maker.description or maker.summary, short_help=maker.summary)
+
+
+class PlantMakers(TyperGroup):
+    """``datasets make``'s subcommands: one per registered plant maker, built on demand."""
+
+    def list_commands(self, ctx):
+        from tmscal.plants.registry import dataset_makers
+
+        return list(dataset_makers())
+
+    def get_command(self, ctx, name):
+        from tmscal.plants.registry import dataset_maker
+
+        return maker_command(dataset_maker(name))  # an unknown plant: ConfigError naming the known ones
+
+
+make_app = typer.Typer(cls=PlantMakers, no_args_is_help=True,
+                       help="Simulate a plant's designed cases into a dataset and report its checks "
+                            "(`tmscal datasets make PLANT --help` lists a plant's options).")
+datasets_app.add_typer(make_app, name="make")

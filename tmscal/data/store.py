@@ -400,7 +400,9 @@ def _verified_table(path: Path, meta: dict, columns: list[str], full: bool) -> p
             f"the dataset is damaged"
         )
     if full and meta.get("data_sha256") is None and meta.get("content_sha256") is not None:
-        if table_sha256(table) != meta["content_sha256"]:
+        # the hash is over the columns in the order they were written, which need not be dataset.json's
+        written = [c for c in pq.ParquetFile(file).schema_arrow.names if c in table.columns]
+        if table_sha256(table[written]) != meta["content_sha256"]:
             raise ArtifactError(_changed(file, meta, "content_sha256"))
     return table
 
