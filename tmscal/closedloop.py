@@ -133,7 +133,9 @@ def run_closed_loop(
     x_lo, x_hi = plant.bounds("states")
     rng = np.random.default_rng(seed)
     noise = np.zeros(plant.ny) if noise_std is None else np.asarray(noise_std, dtype=float).reshape(plant.ny)
-    substeps = choose_substeps(eigenvalues(plant, x, u_prev, cycle.d[0]), dt)
+    # the start point's eigenvalues, but never fewer sub-steps than the plant's author states are
+    # stable over its range (faster flows later in the cycle would otherwise destabilise RK4)
+    substeps = max(choose_substeps(eigenvalues(plant, x, u_prev, cycle.d[0]), dt), int(plant.meta.get("substeps", 1)))
     advance = step_function(plant, dt, substeps)
     controller.reset(model if model is not None else plant, dt, u_prev)
 

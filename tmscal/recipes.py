@@ -31,7 +31,7 @@ from tmscal.tomlfiles import explain, read_toml
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy")
+KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy", "tmscal.calibrate.runner")
 
 
 class Section(BaseModel):

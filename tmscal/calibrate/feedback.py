@@ -122,6 +122,9 @@ class FeedbackDesign:
         Of the loop broken at the first input with the LQG compensator and with the fitted PI + lag.
     margins_control : dict
         python-control's margins of the same two loops.
+    weights : LQGWeights
+        The weights of this design (after any raise of the input weight for the delay margin).
+    notes : list of str
     """
 
     plant: control.StateSpace
@@ -131,6 +134,14 @@ class FeedbackDesign:
     margins_lqg: Margins
     margins_pilag: Margins
     margins_control: dict = field(default_factory=dict)
+    weights: LQGWeights | None = None
+    notes: list = field(default_factory=list)
+
+    @property
+    def delay_margin(self) -> float:
+        """Delay the PI + lag loop tolerates before its phase margin is gone, s: ``PM / ω_c``."""
+        m = self.margins_pilag
+        return float(np.radians(m.phase) / m.w_gain_crossover) if np.isfinite(m.w_gain_crossover) else float("inf")
 
     def loop(self, which: str = "pilag") -> control.StateSpace:
         """Open loop at the first input: plant channel times its compensator (LQG or PI + lag)."""
@@ -258,12 +269,13 @@ def control_margins(L: control.StateSpace) -> dict:
     return {"gain": _num(gm), "phase_deg": _num(pm), "w_gain_crossover": _num(wgc), "w_phase_crossover": _num(wpc)}
 
 
-def fit_pi_lag(C_of_w, band: tuple[float, float], n: int = 40, phase_weight_deg: float = 5.0) -> PILagFit:
+def fit_pi_lag(C_of_w, band: tuple[float, float], n: int = 40, phase_weight_deg: float = 5.0, lag: bool = True) -> PILagFit:
     """Fit (40) to a compensator's response ``C_of_w(w)`` over ``band`` (rad/s).
 
     Least squares on ``[20 log10 |C_fit / C|, (∠C_fit - ∠C) / phase_weight_deg]`` at ``n``
     log-spaced frequencies, in log-parameters (all four positive). Starts from the compensator's
     integral gain at the bottom of the band and its proportional part, with no lag.
+    ``lag=False`` fits a PI alone (``a = b = 0``).
     """
     w = np.logspace(np.log10(band[0]), np.log10(band[1]), n)
     Cw = C_of_w(w)
@@ -272,9 +284,11 @@ def fit_pi_lag(C_of_w, band: tuple[float, float], n: int = 40, phase_weight_deg:
     sign = np.sign(np.real(Cw[0] * 1j * w[0])) or 1.0  # ki sign from the integrator's asymptote
     target = Cw * sign
 
+    def params(theta):
+        return np.exp(theta) if lag else np.r_[np.exp(theta), 0.0, 0.0]
+
     def pilag(theta, ww):
-        kp, ki, a, b = np.exp(theta)
-        return PILag(kp, ki, a, b).response(ww)
+        return PILag(*params(theta)).response(ww)
 
     def residual(theta):
         ratio = pilag(theta, w) / target
@@ -283,13 +297,13 @@ def fit_pi_lag(C_of_w, band: tuple[float, float], n: int = 40, phase_weight_deg:
     ki0 = max(abs(np.real(target[0] * 1j * w[0])), 1e-12)
     kp0 = max(abs(np.real(target[len(w) // 2])), 1e-3 * ki0 / w[len(w) // 2])
     best = None
-    for lag in (1.0, 0.3, 3.0):
-        t0 = 1.0 / np.sqrt(band[0] * band[1])
-        start = np.log([kp0, ki0, t0, t0 * lag])
+    t0 = 1.0 / np.sqrt(band[0] * band[1])
+    for ratio in ((1.0, 0.3, 3.0) if lag else (1.0,)):
+        start = np.log([kp0, ki0, t0, t0 * ratio]) if lag else np.log([kp0, ki0])
         res = least_squares(residual, start, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=4000)
         if best is None or res.cost < best.cost:
             best = res
-    kp, ki, a, b = np.exp(best.x)
+    kp, ki, a, b = params(best.x)
     ratio = PILag(kp, ki, a, b).response(w) / target
     fit = PILag(float(sign * kp), float(sign * ki), float(a), float(b))
     return PILagFit(fit, (float(band[0]), float(band[1])), w, float(np.max(np.abs(20 * np.log10(np.abs(ratio))))),
@@ -297,10 +311,29 @@ def fit_pi_lag(C_of_w, band: tuple[float, float], n: int = 40, phase_weight_deg:
 
 
 def design_feedback(lin: LinearModel, inputs: list[int], input_names: list[str], output: int, spans, weights: LQGWeights,
-                    band_decades: float = 1.0) -> FeedbackDesign:
+                    band_decades: float = 1.0, min_delay_margin: float = 0.0, max_raises: int = 8) -> FeedbackDesign:
     """LQG on ``lin`` for the chosen inputs, each channel fitted by PI + lag over the crossover
-    band (``band_decades`` wide, centred on the LQG loop's crossover at the first input)."""
+    band (``band_decades`` wide, centred on the LQG loop's crossover at the first input).
+
+    ``min_delay_margin`` (s): the model knows nothing of the rig's sensor and actuator lags and
+    transport delays; while the fitted loop tolerates less pure delay than this (``PM / ω_c``),
+    the input weight is raised fourfold and the design repeated (at most ``max_raises`` times)."""
     plant = plant_channels(lin, inputs, output)
+    notes = []
+    for k in range(max_raises + 1):
+        design = _design_once(plant, spans, weights, band_decades, input_names)
+        if design.delay_margin >= min_delay_margin:
+            break
+        if k == max_raises:
+            notes.append(f"delay margin {design.delay_margin:.1f} s is still below {min_delay_margin:g} s after {k} raises")
+            break
+        notes.append(f"delay margin {design.delay_margin:.1f} s < {min_delay_margin:g} s at input weight {weights.input:g}: raised")
+        weights = LQGWeights(weights.output, weights.integral, 4.0 * weights.input, weights.process_noise, weights.measurement_noise)
+    design.notes = notes
+    return design
+
+
+def _design_once(plant, spans, weights: LQGWeights, band_decades: float, input_names) -> FeedbackDesign:
     comp = lqg_compensator(plant, spans, weights)
     L0 = loop_transfer(plant, comp, None, 0)
     wc = crossover(lambda w: response(L0, w))
@@ -308,10 +341,10 @@ def design_feedback(lin: LinearModel, inputs: list[int], input_names: list[str],
         raise SolverError("LQG loop has no gain crossover: cannot place the PI + lag fit band")
     half = 10 ** (band_decades / 2)
     band = (wc / half, wc * half)
-    fits = [fit_pi_lag(lambda w, j=j: response(comp, w, output=j), band) for j in range(len(inputs))]
+    fits = [fit_pi_lag(lambda w, j=j: response(comp, w, output=j), band) for j in range(len(input_names))]
     L_fit = loop_transfer(plant, None, fits, 0)
     design = FeedbackDesign(plant, list(input_names), comp, fits,
-                            margins(lambda w: response(L0, w)), margins(lambda w: response(L_fit, w)))
+                            margins(lambda w: response(L0, w)), margins(lambda w: response(L_fit, w)), weights=weights)
     design.margins_control = {"lqg": control_margins(L0), "pilag": control_margins(L_fit)}
     return design
 

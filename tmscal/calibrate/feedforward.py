@@ -195,6 +195,72 @@ def fit_thresholds(f, classes) -> tuple[float, float, int]:
     return float(cuts[ii[k]]), float(cuts[jj[k]]), int(best)
 
 
+def _check_classes(classes) -> None:
+    counts = {CLASS_NAMES[k]: int(np.sum(classes == k)) for k in CLASS_NAMES}
+    if counts["S0"] < 2 or counts["S1"] < 2:
+        raise DataError(
+            f"the SVM feedforward needs training conditions where the heater is optimally off (S0) and on (S1); "
+            f"got {counts}: widen the condition ranges"
+        )
+
+
+def _fold_labels(n: int, folds: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).permutation(n) % folds
+
+
+def out_of_fold_decision(X, classes, C, sigma, folds: int, seed: int = 0) -> np.ndarray:
+    """Each point's classifier output from a classifier trained on the other folds' S0/S1 points."""
+    X = np.asarray(X, dtype=float)
+    classes = np.asarray(classes, dtype=int)
+    fold = _fold_labels(len(X), folds, seed)
+    f = np.empty(len(X))
+    for k in range(folds):
+        train = (fold != k) & (classes != CLASS_BETWEEN)
+        if len(np.unique(classes[train])) < 2:
+            raise DataError(f"fold {k} of {folds} has training conditions of one class only: fewer folds or more conditions")
+        f[fold == k] = RBFClassifier(C=C, sigma=sigma).fit(X[train], classes[train]).decision_function(X[fold == k])
+    return f
+
+
+@dataclass
+class Candidate:
+    """One hyper-parameter pair of the selection, with its cross-validated accuracy."""
+
+    C: float
+    sigma: float
+    cv_accuracy: float
+    stored_values: int
+    n_support: int
+
+
+def select_feedforward(X, classes, features, u_range, Cs, sigmas, folds: int = 5, seed: int = 0,
+                       max_stored_values: int | None = None) -> tuple["SVMFeedforward", list[Candidate], bool]:
+    """The (C, σ) pair of best cross-validated three-class accuracy among those within the budget
+    of stored values (fewest stored values on a tie); when none fits the budget, the fewest
+    stored values. Returns the fitted feedforward, every candidate, and whether the budget held.
+
+    Cross-validated accuracy: out-of-fold outputs (:func:`out_of_fold_decision`), thresholds
+    fitted on them, and the share of training points the law then classifies right (the
+    thresholds see every fold, so this is slightly optimistic; the validation set is the honest
+    figure)."""
+    X = np.asarray(X, dtype=float)
+    classes = np.asarray(classes, dtype=int)
+    _check_classes(classes)
+    two = classes != CLASS_BETWEEN
+    cands = []
+    for C in Cs:
+        for sigma in sigmas:
+            f = out_of_fold_decision(X, classes, C, sigma, folds, seed)
+            f_lb, f_ub, miss = fit_thresholds(f, classes)
+            clf = RBFClassifier(C=C, sigma=sigma).fit(X[two], classes[two])
+            cands.append(Candidate(float(C), float(sigma), 1.0 - miss / len(X), clf.stored_values() + 2, clf.n_support_))
+    within = [c for c in cands if max_stored_values is None or c.stored_values <= max_stored_values]
+    pool = within or cands
+    best = max(pool, key=lambda c: (c.cv_accuracy, -c.stored_values)) if within else min(pool, key=lambda c: c.stored_values)
+    ff = SVMFeedforward.fit(X, classes, features, u_range, C=best.C, sigma=best.sigma, folds=folds, seed=seed)
+    return ff, cands, bool(within)
+
+
 @dataclass
 class SVMFeedforward:
     """The stored feedforward: classifier, heater law and the names of its features."""
@@ -204,19 +270,22 @@ class SVMFeedforward:
     law: HeaterLaw
 
     @classmethod
-    def fit(cls, X, classes, features, u_range, C=1.0, sigma=None) -> "SVMFeedforward":
-        """Train on conditions ``X`` (n, n_features) with optimal classes (S0/S1/S2 as 0/1/2)."""
+    def fit(cls, X, classes, features, u_range, C=1.0, sigma=None, folds: int | None = None, seed: int = 0) -> "SVMFeedforward":
+        """Train on conditions ``X`` (n, n_features) with optimal classes (S0/S1/S2 as 0/1/2).
+
+        The classifier sees the S0 and S1 points; the thresholds ``f_lb``, ``f_ub`` minimise the
+        misclassified training points of all three classes, with each point's ``f`` taken
+        out of fold when ``folds`` is given (from a classifier not trained on it). In-sample, the
+        S0 and S1 points all sit outside the margin (``|f| >= 1`` for a hard margin), so the
+        thresholds would open the S2 band to the whole margin; out of fold they see where
+        unseen points fall."""
         X = np.asarray(X, dtype=float)
         classes = np.asarray(classes, dtype=int)
+        _check_classes(classes)
         two = classes != CLASS_BETWEEN
-        counts = {CLASS_NAMES[k]: int(np.sum(classes == k)) for k in CLASS_NAMES}
-        if np.sum(classes == CLASS_OFF) < 2 or np.sum(classes == CLASS_ON) < 2:
-            raise DataError(
-                f"the SVM feedforward needs training conditions where the heater is optimally off (S0) and on (S1); "
-                f"got {counts}: widen the condition ranges"
-            )
         clf = RBFClassifier(C=C, sigma=sigma).fit(X[two], classes[two])
-        f_lb, f_ub, _ = fit_thresholds(clf.decision_function(X), classes)
+        f = out_of_fold_decision(X, classes, C, sigma, folds, seed) if folds else clf.decision_function(X)
+        f_lb, f_ub, _ = fit_thresholds(f, classes)
         return cls(list(features), clf, HeaterLaw(f_lb, f_ub, float(u_range[0]), float(u_range[1])))
 
     def decision(self, X) -> np.ndarray:
@@ -260,9 +329,9 @@ class SVMFeedforward:
 class Feature:
     """One input of the feedforward map, from the disturbances ``d`` and the setpoint.
 
-    ``kind``: ``"disturbance"`` (``d[i]``), ``"setpoint"``, or ``"bilinear"``
-    (``c[0] + c[1] d[i] + c[2] d[j] + c[3] d[i] d[j]``: a heat-rejection law (13) in speed and
-    load, or a flow proportional to speed).
+    ``kind``: ``"disturbance"`` (``d[i]``), ``"setpoint"``, ``"margin"`` (``setpoint - d[i]``),
+    or ``"bilinear"`` (``c[0] + c[1] d[i] + c[2] d[j] + c[3] d[i] d[j]``: a heat-rejection law
+    (13) in speed and load, or a flow proportional to speed).
     """
 
     name: str
@@ -276,6 +345,8 @@ class Feature:
             return float(d[self.i])
         if self.kind == "setpoint":
             return float(setpoint)
+        if self.kind == "margin":
+            return float(setpoint) - float(d[self.i])
         if self.kind == "bilinear":
             a, b = float(d[self.i]), float(d[self.j])
             return self.c[0] + self.c[1] * a + self.c[2] * b + self.c[3] * a * b

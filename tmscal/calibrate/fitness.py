@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from tmscal.calibrate.trim import SplitChannel, Trim
+from tmscal.calibrate.trim import SplitChannel, Trim, state_guess
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached
 from tmscal.models.linearise import linearise
@@ -110,12 +110,19 @@ class LoopSpec:
 
 @dataclass(frozen=True)
 class FitnessSpec:
-    """Settings of the fitness (defaults: the paper's η = 1, τ = 30 s, horizon 10 τ)."""
+    """Settings of the fitness (defaults: the paper's η = 1, τ = 30 s, horizon 10 τ).
+
+    ``substeps``: RK4 sub-steps per ``dt`` of the responses; None takes the model's own
+    (``meta["substeps"]``, where its author states what is stable), else the fewest that are
+    stable at each condition's runs. ``jit`` compiles the response function with the C compiler
+    (about five times faster; a second or two to build per process)."""
 
     tau: float = 30.0
     eta: float = 1.0
     horizon_taus: float = 10.0
     dt: float = 1.0
+    substeps: int | None = None
+    jit: bool = False
 
     @property
     def horizon(self) -> float:
@@ -140,8 +147,8 @@ class FitnessProblem:
         Inputs that are neither the loop's nor a held loop's stay here.
     d_default : ndarray, shape (n_d,)
         Disturbances outside ``loop.condition``.
-    x_guess : ndarray, shape (n_x,)
-        Start of the first trim of each condition.
+    x_guess : ndarray, shape (n_x,), optional
+        Start of the first trim of each condition; default every state at the setpoint.
     d_bounds : (ndarray, ndarray), optional
         Ranges the ``d+``/``d-`` steps are clipped to, shape (n_d,) each; default the model's.
     """
@@ -172,7 +179,7 @@ class FitnessProblem:
         lo, hi = m.bounds("inputs")
         self.u_default = np.where(np.isfinite(lo), lo, 0.0) if self.u_default is None else np.asarray(self.u_default, float)
         self.d_default = np.zeros(m.nd) if self.d_default is None else np.asarray(self.d_default, float)
-        self.x_guess = np.zeros(m.nx) if self.x_guess is None else np.asarray(self.x_guess, float)
+        self.x_guess = None if self.x_guess is None else np.asarray(self.x_guess, float)
         if self.d_bounds is None:
             self.d_bounds = m.bounds("disturbances")
         self.i_y = m.output_names.index(lp.output)
@@ -279,7 +286,7 @@ def fitness_values(I_u_plus, I_u_minus, I_d_plus, I_d_minus, eta: float):
     return F_r, F_d, F
 
 
-def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: int, i_y: int) -> ca.Function:
+def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: int, i_y: int, jit: bool = False) -> ca.Function:
     """``(X0[n_x, m], U[n_u, m], D[n_d, m], p) -> Y[n_steps + 1, m]``: output ``i_y`` of ``m``
     open-loop runs from ``X0`` with inputs held, at samples ``0, dt, ..., n_steps dt``."""
 
@@ -293,9 +300,10 @@ def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: 
         one = ca.Function("one", [X, U, D, P], [step(X, U, D, Pm), out(X, U, D, Pm)[i_y, :]])
         acc = one.mapaccum("acc", n_steps + 1, [0], [0])
         _, Y = acc(X, ca.repmat(U, 1, n_steps + 1), ca.repmat(D, 1, n_steps + 1), ca.repmat(P, 1, n_steps + 1))
-        return ca.Function(f"{model.name}_responses", [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T])
+        opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}} if jit else {}
+        return ca.Function(f"{model.name}_responses", [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T], opts)
 
-    return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), int(i_y)), model, build)
+    return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), int(i_y), bool(jit)), model, build)
 
 
 def _weighted_gains(model: Model, x, u, d, i_y: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
@@ -334,7 +342,7 @@ def evaluate_condition(problem: FitnessProblem, values, setpoint: float, trim: T
     fast = np.full(K, np.nan)
     feasible = np.zeros(K, dtype=bool)
     states, inputs, sides = [None] * K, [None] * K, []
-    x_guess = problem.x_guess
+    x_guess = problem.x_guess if problem.x_guess is not None else state_guess(m, float(setpoint))
     n_failed = 0
     guess_fast = 0.5 * (lp.fast_limits[0] + lp.fast_limits[1])
     s_guess = None
@@ -406,10 +414,12 @@ def _integrals(problem: FitnessProblem, d0, states, inputs, feasible, I):
     n_runs = 4 * K
     while len(X0) < n_runs:
         X0.append(X0[0]), U.append(U[0]), D.append(D[0])
-    # sub-steps for the fastest of the runs: the actuators stepped to their limits change the flows
-    lam = np.concatenate([np.linalg.eigvals(linearise(m, X0[i], U[i], D[i]).A) for i in range(4 * len(ks))])
-    substeps = choose_substeps(lam, spec.dt)
-    fn = _response_function(m, spec.dt, substeps, spec.n_steps, n_runs, problem.i_y)
+    substeps = spec.substeps or m.meta.get("substeps")
+    if not substeps:
+        # the fastest of the runs: actuators stepped to their limits change the flows
+        lam = np.concatenate([np.linalg.eigvals(linearise(m, X0[i], U[i], D[i]).A) for i in range(4 * len(ks))])
+        substeps = choose_substeps(lam, spec.dt)
+    fn = _response_function(m, spec.dt, int(substeps), spec.n_steps, n_runs, problem.i_y, spec.jit)
     Y = np.asarray(fn(np.array(X0).T, np.array(U).T, np.array(D).T, m.p))  # (n_steps + 1, n_runs)
     t = np.arange(spec.n_steps + 1) * spec.dt
     n_failed = 0

@@ -44,6 +44,14 @@ TOL_H = 1e-8
 """Convergence: max |h - target| (output units)."""
 
 
+def state_guess(model: Model, value: float) -> np.ndarray:
+    """A start for a trim: every state at ``value`` (a setpoint), except states whose bounds exclude
+    it (an actuator position, a fraction), which start in the middle of their bounds."""
+    lo, hi = model.bounds("states")
+    mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), np.where(np.isfinite(lo), lo, np.where(np.isfinite(hi), hi, 0.0)))
+    return np.where((lo <= value) & (value <= hi), float(value), mid)
+
+
 @dataclass(frozen=True)
 class SplitChannel:
     """Another loop held at its setpoint by its valve and heater in split range (see module)."""
@@ -145,15 +153,32 @@ class Trim:
         x = np.asarray(x_guess, dtype=float).reshape(m.nx).copy()
         v0 = float(np.clip(u[self.i_u] if u_guess is None else u_guess, self.lower, self.upper))
         s = np.zeros(len(self.held)) if s_guess is None else np.clip(np.asarray(s_guess, dtype=float), -1, 1)
+        res = self._attempt(u, d, values, x, v0, s, t0)
+        mid = 0.5 * (self.lower + self.upper)
+        if res.status == "failed" and (v0 != mid or np.any(s != 0)):  # once more from the middle of every range
+            again = self._attempt(u, d, values, x, mid, np.zeros(len(self.held)), t0)
+            again.iterations += res.iterations
+            return again
+        return res
+
+    def _attempt(self, u, d, values, x, v0, s, t0) -> TrimResult:
+        m = self.model
         active = np.ones(len(self.held), dtype=bool)
         iterations = 0
-        # Newton on everything; held channels that run out of range are fixed at their end (active set)
-        for _ in range(len(self.held) + 1):
-            z, ok, it = self._newton_full(np.r_[x, v0, s], u, d, values, active)
+        # Newton on everything; held channels that run out of range are fixed at their end, and freed
+        # again if the solution shows their target on the other side (an active set)
+        for _ in range(2 * len(self.held) + 1):
+            z, ok, it, pinned = self._newton_full(np.r_[x, v0, s], u, d, values, active)
             iterations += it
             xz, vz, sz = z[: m.nx], z[m.nx], z[m.nx + 1 :]
-            out = active & (np.abs(sz) > 1.0)
+            out = active & ((np.abs(sz) > 1.0) | pinned)
             if ok and not out.any():
+                free = self._misplaced(xz, self._inputs(u, vz, sz), d, values, sz, active)
+                if free.any():
+                    active |= free
+                    s = np.where(free, 0.9 * sz, sz)
+                    x, v0 = xz, float(np.clip(vz, self.lower, self.upper))
+                    continue
                 if self.lower <= vz <= self.upper:
                     return self._result("ok", xz, self._inputs(u, vz, sz), d, iterations, t0, held=~active, s=sz)
                 break
@@ -164,6 +189,17 @@ class Trim:
             x, v0 = xz, float(np.clip(vz, self.lower, self.upper))
         return self._bracket(u, d, values, x, s, active, iterations, t0)
 
+    def _misplaced(self, x, u, d, values, s, active) -> np.ndarray:
+        """Held channels fixed at an end whose target lies back inside their range: at the top end
+        (most heat, or the valve's highest) but above the target, or at the bottom end but below it.
+        Channels are set up so that raising ``s`` raises their output."""
+        y = self.model.output(x, u, d)
+        out = np.zeros(len(self.held), dtype=bool)
+        for j in np.flatnonzero(~active):
+            err = y[self.i_y[1 + j]] - values[1 + j]
+            out[j] = (s[j] >= 1.0 and err > TOL_H) or (s[j] <= -1.0 and err < -TOL_H)
+        return out
+
     def held_state(self, u, d, values, x_guess, s_guess=None):
         """Steady state with the primary input fixed at its value in ``u`` and the held loops trimmed
         (softly): ``(x, s, saturated, converged, iterations)``."""
@@ -173,7 +209,8 @@ class Trim:
         active = np.ones(len(self.held), dtype=bool)
         x = np.asarray(x_guess, dtype=float).reshape(m.nx)
         n_it = 0
-        for _ in range(len(self.held) + 1):
+        free_none = np.zeros(len(self.held), dtype=bool)
+        for _ in range(2 * len(self.held) + 1):
             def ev(z, active=active.copy(), s=s.copy()):
                 ss = s.copy()
                 ss[active] = z[m.nx :]
@@ -183,13 +220,21 @@ class Trim:
                 cols = np.r_[np.ones(m.nx, dtype=bool), active]
                 return R[keep], J[np.ix_(keep, cols)]
 
-            z, ok, it = _newton(ev, np.r_[x, s[active]], m.nx)
+            n_a = int(active.sum())
+            z, ok, it, pinned = _newton(ev, np.r_[x, s[active]], m.nx, -np.ones(n_a), np.ones(n_a))
             n_it += it
             sz = s.copy()
             sz[active] = z[m.nx :]
-            out = active & (np.abs(sz) > 1.0)
+            was_pinned = np.zeros(len(self.held), dtype=bool)
+            was_pinned[active] = pinned
+            out = active & ((np.abs(sz) > 1.0) | was_pinned)
             x = z[: m.nx]
             if not out.any():
+                free = self._misplaced(x, self._inputs(u, u[self.i_u], sz), d, values, sz, active) if ok else free_none
+                if free.any():
+                    active = active | free
+                    s = np.where(free, 0.9 * sz, sz)
+                    continue
                 return x, sz, ~active, ok, n_it
             s = np.where(out, np.sign(sz), sz)
             active &= ~out
@@ -217,10 +262,14 @@ class Trim:
             R, J = np.asarray(R).reshape(-1), np.asarray(J)
             return R[keep], J[np.ix_(keep, keep)]
 
-        zr, ok, it = _newton(ev, z[keep], m.nx, (self.lower, self.upper))
+        n_a = int(active.sum())
+        lo, hi = np.r_[self.lower, -np.ones(n_a)], np.r_[self.upper, np.ones(n_a)]
+        zr, ok, it, pinned = _newton(ev, z[keep], m.nx, lo, hi)
         zz = np.r_[zr[: m.nx + 1], s_fixed]
         zz[m.nx + 1 :][active] = zr[m.nx + 1 :]
-        return zz, ok, it
+        held_pinned = np.zeros(len(self.held), dtype=bool)
+        held_pinned[active] = pinned[1:]
+        return zz, ok, it, held_pinned
 
     def _bracket(self, u, d, values, x, s, active, iterations, t0):
         """Primary output at the primary input's two limits (held loops trimmed), then Brent."""
@@ -242,17 +291,34 @@ class Trim:
             state["x"], state["s"] = xs, ss
             return val
 
-        g_lo, g_hi = g(self.lower), g(self.upper)
+        lo, hi = self.lower, self.upper
+        g_lo, g_hi = g(lo), g(hi)
+        # a limit without a steady state (temperatures beyond the model's range): pull it inwards
+        for _ in range(6):
+            if np.isfinite(g_lo) and np.isfinite(g_hi):
+                break
+            if not np.isfinite(g_hi):
+                hi = 0.5 * (lo + hi)
+                g_hi = g(hi)
+            if not np.isfinite(g_lo):
+                lo = 0.5 * (lo + hi)
+                g_lo = g(lo)
         if not (np.isfinite(g_lo) and np.isfinite(g_hi)):
             return self._result("failed", x, self._inputs(u, self.lower, s), d, state["it"], t0,
                                 "no steady state at a limit of the primary input")
         if g_lo * g_hi > 0:
-            v = self.lower if abs(g_lo) < abs(g_hi) else self.upper
+            if abs(g_lo) < abs(g_hi):
+                v = self.lower if lo == self.lower else lo
+            else:
+                v = self.upper if hi == self.upper else hi
+            if v not in (self.lower, self.upper):  # the limit itself has no steady state: cannot say which side
+                return self._result("failed", x, self._inputs(u, v, s), d, state["it"], t0,
+                                    "no steady state at a limit of the primary input, and the target is not in between")
             val, xs, ss, sat = memo[v]
             return self._result("infeasible", xs, self._inputs(u, v, ss), d, state["it"], t0, side="above" if val < 0 else "below",
                                 held=sat, s=ss)
         try:
-            v = brentq(lambda v: np.nan_to_num(g(v)), self.lower, self.upper, xtol=1e-13, rtol=4e-16, maxiter=100)
+            v = brentq(lambda v: np.nan_to_num(g(v)), lo, hi, xtol=1e-13, rtol=1e-15, maxiter=100)
         except (ValueError, RuntimeError) as exc:
             return self._result("failed", x, self._inputs(u, self.lower, s), d, state["it"], t0, f"bisection failed: {exc}")
         val, xs, ss, sat = memo.get(v) or (g(v), state["x"], state["s"], ())
@@ -267,29 +333,35 @@ class Trim:
                           s=None if s is None else np.asarray(s, dtype=float).copy())
 
 
-def _newton(evaluate, z, nx, limits=None, max_iter=MAX_ITER):
+def _newton(evaluate, z, nx, lower=None, upper=None, max_iter=MAX_ITER):
     """Damped Newton on ``R(z) = 0`` with backtracking on ``|R|``; a NaN residual halves the step.
 
-    ``limits`` bound ``z[nx]`` loosely: a step is cut so it goes at most a little past them,
-    keeping the iterate where the model is usually defined (the solution may still lie outside)."""
+    ``lower``/``upper`` (arrays over ``z[nx:]``) bound those variables loosely: a step is cut so
+    it goes at most a little past them, keeping the iterate where the model is usually defined.
+    A variable cut there on more than three iterations in a row has its solution beyond the bound:
+    Newton stops. Returns ``(z, converged, iterations, pinned)`` with ``pinned`` the boolean mask
+    over ``z[nx:]`` of the variables that stopped it (all False otherwise)."""
     R, J = evaluate(z)
     norm = _norm(R)
-    pinned = 0
+    n_v = len(z) - nx
+    count = np.zeros(n_v, dtype=int)
+    none = np.zeros(n_v, dtype=bool)
     for it in range(1, max_iter + 1):
         if _converged(R, z, nx):
-            return z, True, it - 1
+            return z, True, it - 1, none
         try:
             step = -np.linalg.solve(J, R)
         except np.linalg.LinAlgError:
             step = -np.linalg.lstsq(J, R, rcond=None)[0]
         if not np.all(np.isfinite(step)):
-            return z, False, it
+            return z, False, it, none
         alpha = 1.0
-        if limits is not None:
-            alpha = _fraction_to_margin(z[nx], step[nx], *limits)
-            pinned = pinned + 1 if alpha < 1.0 else 0
-            if pinned > 3:  # the solution lies beyond the limits: leave it to the bracket
-                return z, False, it
+        if lower is not None and n_v:
+            cuts = _fractions_to_margin(z[nx:], step[nx:], lower, upper)
+            alpha = float(cuts.min())
+            count = np.where(cuts < 1.0, count + 1, 0)
+            if np.any(count > 3):  # a solution beyond the bounds: leave it to the caller
+                return z, False, it, count > 3
         for _ in range(30):
             z_new = z + alpha * step
             R_new, J_new = evaluate(z_new)
@@ -298,20 +370,22 @@ def _newton(evaluate, z, nx, limits=None, max_iter=MAX_ITER):
                 break
             alpha *= 0.5
         else:
-            return z, False, it
+            return z, False, it, none
         z, R, J, norm = z_new, R_new, J_new, n_new
-    return z, _converged(R, z, nx), max_iter
+    return z, _converged(R, z, nx), max_iter, none
 
 
-def _fraction_to_margin(v, dv, lower, upper, margin=0.05):
-    """Largest alpha <= 1 with ``v + alpha dv`` inside the limits widened by ``margin`` of their span."""
+def _fractions_to_margin(v, dv, lower, upper, margin=0.05):
+    """Per variable, the largest alpha <= 1 keeping ``v + alpha dv`` inside the bounds widened by
+    ``margin`` of their span (at least 1e-3)."""
     span = upper - lower
     lo, hi = lower - margin * span, upper + margin * span
-    if dv > 0 and v + dv > hi:
-        return max((hi - v) / dv, 1e-3)
-    if dv < 0 and v + dv < lo:
-        return max((lo - v) / dv, 1e-3)
-    return 1.0
+    out = np.ones(len(v))
+    up = (dv > 0) & (v + dv > hi)
+    down = (dv < 0) & (v + dv < lo)
+    out[up] = np.maximum((hi[up] - v[up]) / dv[up], 1e-3)
+    out[down] = np.maximum((lo[down] - v[down]) / dv[down], 1e-3)
+    return out
 
 
 def _norm(R) -> float:

@@ -1,0 +1,162 @@
+"""The closed-loop proof: the new controller and the baseline on the plant over a test matrix.
+
+Each condition is a cycle: a settling period at the first setpoints (left out of the metrics),
+then the recipe's setpoint schedules per loop and its disturbance steps, on the plant that plays
+the real system (rig effects on) through :func:`tmscal.closedloop.run_closed_loop`. Both
+controllers start from the same state (the plant's steady state at the new controller's first
+feedforward setting) and measure the controlled temperatures with thermocouple noise.
+
+Metrics per loop and condition (id ``<loop>-<condition>``): RMSE of the true outlet temperature
+to its setpoint, the share of time outside ``± band``, and the heater energy (kWh).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tmscal.calibrate.recipe import ROLES, CalibrateRecipe, ProofCondition
+from tmscal.calibrate.trim import DirectChannel, Trim, state_guess
+from tmscal.closedloop import ClosedLoopResult, Cycle, run_closed_loop
+from tmscal.errors import ConfigError
+from tmscal.models.protocol import Model
+
+
+@dataclass
+class ProofCase:
+    """One condition of the test matrix, ready to run."""
+
+    id: str
+    condition: ProofCondition
+    cycle: Cycle
+    x0: np.ndarray
+    u0: np.ndarray
+    start_status: str
+
+
+@dataclass
+class LoopRun:
+    """One controller on one condition."""
+
+    case: str
+    controller: str
+    result: ClosedLoopResult
+    y_true: np.ndarray
+    metrics: dict
+
+
+def schedule(points, t) -> np.ndarray:
+    pts = sorted((float(a), float(b)) for a, b in points)
+    times = np.array([a for a, _ in pts])
+    values = np.array([b for _, b in pts])
+    idx = np.searchsorted(times, t, side="right") - 1
+    return values[np.clip(idx, 0, None)]
+
+
+def build_cycle(recipe: CalibrateRecipe, plant: Model, cond: ProofCondition) -> Cycle:
+    """The cycle of one condition (see module); times in the recipe count from the end of settling."""
+    p = recipe.proof
+    settle = p.settle_s
+    t = np.arange(0.0, settle + p.duration + 0.5 * p.dt, p.dt)
+    names = plant.disturbance_names
+    s = recipe.signals
+    role_names = {"speed": [s.speed], "load": [s.load], "water_temperature": [s.water_temperature],
+                  "water_flow": [lp.water_flow for lp in recipe.loops]}
+    base = np.zeros(len(names))
+    lo, hi = plant.bounds("disturbances")
+    for i, n in enumerate(names):
+        if n in recipe.conditions.defaults:
+            base[i] = recipe.conditions.defaults[n]
+        else:
+            mid = 0.5 * (lo[i] + hi[i])
+            base[i] = mid if np.isfinite(mid) else 0.0
+    for role in ROLES:
+        for n in role_names[role]:
+            if n not in names:
+                raise ConfigError(f"proof: plant {plant.name!r} has no disturbance {n!r} ({role}); it has {names}")
+            base[names.index(n)] = getattr(cond, role)
+    D = np.tile(base, (len(t), 1))
+    for step in p.steps:
+        on = t >= settle + step.t
+        for role, change in step.change.items():
+            for n in role_names[role]:
+                D[on, names.index(n)] += change
+    D = np.clip(D, lo, hi)
+    refs, ref_names = [], []
+    for lp in recipe.loops:
+        pts = p.setpoints.get(lp.name, [(0.0, lp.setpoint)])
+        first = sorted(pts)[0][1]
+        r = np.where(t < settle, first, schedule([(a + settle, b) for a, b in pts], t))
+        refs.append(r)
+        ref_names.append(lp.output)
+    return Cycle(cond.id, t, D, np.column_stack(refs), ref_names)
+
+
+def start_state(plant: Model, recipe: CalibrateRecipe, cycle: Cycle, heaters) -> tuple[np.ndarray, np.ndarray, str]:
+    """The plant's steady state with the heaters at ``heaters`` and the valves trimmed to the first
+    setpoints (softly: a valve that cannot hold its setpoint sits at its limit)."""
+    loops = recipe.loops
+    trim = Trim(plant, loops[0].output, loops[0].valve, loops[0].valve_limits,
+                [DirectChannel(lp.output, lp.valve, lp.valve_limits) for lp in loops[1:]])
+    lo, _ = plant.bounds("inputs")
+    u = np.where(np.isfinite(lo), lo, 0.0)
+    for lp, q in zip(loops, heaters):
+        u[plant.input_names.index(lp.heater)] = q
+    res = trim.solve(u, cycle.d[0], cycle.r[0], state_guess(plant, float(cycle.r[0, 0])))
+    if res.status == "failed":  # at these heater levels the valves cannot be trimmed: start with the heaters off
+        for lp in loops:
+            u[plant.input_names.index(lp.heater)] = lp.heater_limits[0]
+        res = trim.solve(u, cycle.d[0], cycle.r[0], state_guess(plant, float(cycle.r[0, 0])))
+        if res.status == "failed":
+            raise ConfigError(f"proof condition {cycle.name!r}: no steady state of plant {plant.name!r} to start from ({res.message})")
+        return res.x, res.u, f"{res.status} (heaters off)"
+    return res.x, res.u, res.status
+
+
+def loop_metrics(recipe: CalibrateRecipe, plant: Model, run: ClosedLoopResult, y_true: np.ndarray) -> dict:
+    """Per loop: RMSE, % time outside the band and heater energy over the samples after settling."""
+    keep = run.t >= recipe.proof.settle_s
+    out = {}
+    for j, lp in enumerate(recipe.loops):
+        e = y_true[keep, j] - run.r[keep, j]
+        q = run.u[keep, plant.input_names.index(lp.heater)]
+        out[lp.name] = {
+            "rmse": float(np.sqrt(np.mean(e**2))) if keep.any() else math.nan,
+            "pct_outside": float(100.0 * np.mean(np.abs(e) > recipe.proof.band)) if keep.any() else math.nan,
+            "heater_kWh": float(np.sum(q) * recipe.proof.dt / 3600.0),
+        }
+    return out
+
+
+def _run_item(item) -> LoopRun:
+    """Job: ``(recipe, plant, model, controller, case, noise, seed)``."""
+    recipe, plant, model, controller, case, noise, seed = item
+    res = run_closed_loop(plant, controller, case.cycle, case.x0, case.u0, model=model, noise_std=noise, seed=seed)
+    idx = [plant.output_names.index(lp.output) for lp in recipe.loops]
+    y_true = np.array([plant.output(x, u, d)[idx] for x, u, d in zip(res.x, res.u, res.d)]) if len(res.t) else np.zeros((0, len(idx)))
+    return LoopRun(case.id, controller.name, res, y_true, loop_metrics(recipe, plant, res, y_true))
+
+
+def noise_vector(recipe: CalibrateRecipe, plant: Model) -> np.ndarray:
+    """Thermocouple noise on every temperature output (degC), none on the rest."""
+    return np.array([recipe.plant.noise if s.unit in ("degC", "K") else 0.0 for s in plant.outputs])
+
+
+def run_matrix(recipe, plant, model, controllers, cases, executor=None, progress=None, description="closed loops") -> list[LoopRun]:
+    """Every controller on every case (seeded per case, the same noise for both controllers)."""
+    from tmscal.parallel import Executor
+
+    noise = noise_vector(recipe, plant)
+    items = [(recipe, plant, model, ctrl, case, noise, recipe.seed + 1000 * k) for k, case in enumerate(cases) for ctrl in controllers]
+    return (executor or Executor()).map(_run_item, items, progress=progress, description=description)
+
+
+def scaled_params(plant: Model, patterns, factor: float) -> dict[str, float]:
+    """The plant's parameters matching any of the glob ``patterns``, times ``factor``."""
+    out = {s.name: float(v) * factor for s, v in zip(plant.params, plant.p) if any(fnmatch.fnmatch(s.name, pt) for pt in patterns)}
+    if not out:
+        raise ConfigError(f"sensitivity: no parameter of plant {plant.name!r} matches {list(patterns)}")
+    return out
