@@ -20,7 +20,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -56,6 +56,7 @@ class Recipe(Section):
     dataset: str | None = None
     seed: int = 0
     description: str = ""
+    quickstart: Literal["default", "full", "skip"] = "default"
     channels: ChannelRoles = Field(default_factory=ChannelRoles)
     acceptance: dict[str, str] = Field(default_factory=dict)
 

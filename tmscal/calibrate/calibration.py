@@ -85,6 +85,29 @@ class Calibration:
     engine: str | None = None
     notes: list[str] = field(default_factory=list)
 
+    def design_model(self, out_root="reports", store=None):
+        """The model the calibration was designed on (and its controllers predict with), rebuilt
+        from its ``[model]`` reference, with the coefficients a recalibration changed."""
+        from tmscal.models.protocol import Model
+        from tmscal.models.reference import ModelRef, resolve_model
+
+        ref = self.model.get("ref")
+        if not ref:
+            raise ArtifactError("calibration: no model reference stored (model.ref); cannot rebuild its design model")
+        model = resolve_model(ModelRef(**ref), out_root=out_root, store=store).model
+        changed = self.model.get("params", {})
+        if changed:
+            names = [s.name for s in model.params]
+            unknown = [k for k in changed if k not in names]
+            if unknown:
+                raise ArtifactError(f"calibration: model.params names {unknown}, not parameters of {model.name!r}")
+            p = model.p.copy()
+            for k, v in changed.items():
+                p[names.index(k)] = float(v)
+            model = Model(model.name, model.states, model.inputs, model.disturbances, model.outputs, model.params, p,
+                          model.f, model.h, dict(model.meta))
+        return model
+
     def save(self, path) -> Path:
         payload = {"loops": [lp.to_dict() for lp in self.loops], "model": self.model, "notes": list(self.notes)}
         if self.engine:

@@ -153,6 +153,32 @@ class ProofRecipe(Section):
     settle_s: float = Field(default=0.0, ge=0, description="samples before this time are left out of the metrics")
 
 
+class Fig14Recipe(Section):
+    """The before/after trace of §VI (Fig. 14): a setpoint step on one loop at one proof condition."""
+
+    condition: str | None = Field(default=None, description="a proof condition id (default: the first)")
+    loop: str | None = Field(default=None, description="default: the first loop")
+    setpoints: tuple[float, float] = (100.0, 90.0)
+    duration: float = Field(default=900.0, gt=0)
+    step_at: float = Field(default=300.0, ge=0)
+
+
+class RecalibrationRecipe(Section):
+    """§VI: recalibrate for a new engine from its closed-loop logs (``--engine new``)."""
+
+    engine: str | None = Field(default=None, description='"new" recalibrates from [recalibration] dataset')
+    dataset: str | None = Field(default=None, description="closed-loop logs of the new engine")
+    baseline: str | None = Field(default=None, description="the old calibration: calibration.json, a run directory "
+                                 "or a recipe stem (its latest run)")
+    name: str | None = Field(default=None, description="the new engine's name (default: the dataset's)")
+    inlets: dict[str, str] = Field(default_factory=dict, description="loop name -> logged engine inlet temperature")
+    burn_in_s: float = Field(default=60.0, ge=0)
+    settle_after_speed_s: float = Field(default=20.0, ge=0)
+    sensor_lags: list[float] = Field(default_factory=lambda: [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
+    forgetting: float = Field(default=1.0, gt=0, le=1)
+    figure: Fig14Recipe = Field(default_factory=Fig14Recipe)
+
+
 class AnalysisRecipe(Section):
     """§III's coupling analysis (27): which states are the engine block and which feed each loop's inlet."""
 
@@ -174,13 +200,14 @@ class CalibrateRecipe(Recipe):
     feedback: FeedbackRecipe = Field(default_factory=FeedbackRecipe)
     proof: ProofRecipe = Field(default_factory=ProofRecipe)
     analysis: AnalysisRecipe = Field(default_factory=AnalysisRecipe)
+    recalibration: RecalibrationRecipe = Field(default_factory=RecalibrationRecipe)
 
     @model_validator(mode="after")
     def _loops(self):
         names = [lp.name for lp in self.loops]
         if not names or len(set(names)) != len(names):
             raise ValueError(f"loops must have distinct names, got {names}")
-        for key in list(self.proof.setpoints) + list(self.analysis.inlet_states):
+        for key in list(self.proof.setpoints) + list(self.analysis.inlet_states) + list(self.recalibration.inlets):
             if key not in names:
                 raise ValueError(f"proof.setpoints.{key}: no such loop (loops: {names})")
         for role_map, what in ((self.fitness.steps, "fitness.steps"), (self.fitness.directions, "fitness.directions"),

@@ -185,7 +185,8 @@ def run(recipe: CalibrateRecipe, ctx: RunContext) -> CalibrationRun:
     wall = {}
     resolved = resolve_model(recipe.model, out_root=ctx.out_root, store=ctx.store)
     model = resolved.model
-    model_info = {"source": recipe.model.describe(), "name": model.name, **_provenance(resolved)}
+    model_info = {"source": recipe.model.describe(), "name": model.name, **_provenance(resolved),
+                  "ref": recipe.model.model_dump(exclude_none=True)}
     plant = plant_model(recipe.plant.name, _plant_params(recipe))
     setups = loop_setups(model, recipe)
     t0 = time.perf_counter()
@@ -271,6 +272,18 @@ def _warn(run: CalibrationRun, ctx: RunContext) -> None:
 
 @runner("fitness-svm")
 def run_fitness_svm(recipe: CalibrateRecipe, ctx: RunContext):
+    if recipe.recalibration.engine == "new":
+        from tmscal.calibrate import new_engine
+
+        rec = new_engine.recalibrate_run(recipe, ctx)
+        for note in rec.notes:
+            ctx.warn("recalibration_no_truth", note, degrades=False)
+        if ctx.artifacts is not None:
+            rec.new.save(ctx.artifacts / "calibration.json")
+        m = new_engine.metrics(rec)
+        return m, new_engine.document(rec, m), rec.dataset
+    if recipe.recalibration.engine not in (None, ""):
+        raise ConfigError(f"recalibration.engine = {recipe.recalibration.engine!r}: only 'new' is known here")
     res = run(recipe, ctx)
     _warn(res, ctx)
     if ctx.artifacts is not None:

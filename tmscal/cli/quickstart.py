@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 import time
+import tomllib
 from pathlib import Path
 
+import typer
 from rich.table import Table
 
 from tmscal.cli import options as O
@@ -35,7 +37,8 @@ PARALLEL_COMMANDS = ("identify",)
 
 
 @app.command()
-def quickstart(out: Path = O.Out, quiet: bool = O.Quiet, jobs: int = O.Jobs) -> int:
+def quickstart(out: Path = O.Out, quiet: bool = O.Quiet, jobs: int = O.Jobs,
+               full: bool = typer.Option(False, "--full", help="Also run the recipes marked quickstart = \"full\".")) -> int:
     """Run every shipped recipe on the shipped datasets; write <out>/quickstart/index.html."""
     from tmscal.cli.main import run as run_cli
     from tmscal.data.ingest import sources_match
@@ -52,6 +55,9 @@ def quickstart(out: Path = O.Out, quiet: bool = O.Quiet, jobs: int = O.Jobs) -> 
         argv = ["ingest", *srcs, "--dataset", name, "--channels", str(root / channel_map), "--force", "--out", str(out)]
         steps.append({"name": f"ingest-{name}", "command": "ingest", "argv": argv})
     for recipe in sorted(shipped_recipes().glob("*.toml")):
+        tier = tomllib.loads(recipe.read_text(encoding="utf-8")).get("quickstart", "default")
+        if tier == "skip" or (tier == "full" and not full):
+            continue
         argv = [command_of(recipe), str(recipe), "--out", str(out)]
         if argv[0] in PARALLEL_COMMANDS:
             argv += ["--jobs", str(jobs)]

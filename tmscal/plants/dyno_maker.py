@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+from tmscal.errors import ConfigError
 from tmscal.plants.registry import Check, DatasetMaker, MadeDataset, MakeContext, MakerOption, register_maker
 
 
 def make(opts: dict, ctx: MakeContext) -> MadeDataset:
     from tmscal.plants import dyno_report
     from tmscal.plants.dyno_make import make_dyno
+
+    if opts.get("engine_change") is not None:  # §VI: closed-loop logs of a changed engine (tmscal.calibrate)
+        from tmscal.calibrate import engine_change
+
+        ds = engine_change.make_engine_change(opts["calibration"], opts["engine_change"], seed=opts["seed"],
+                                              noise=opts["noise"], name=ctx.name)
+        return MadeDataset(ds, engine_change.document(ds), engine_change.metrics(ds), [])
 
     ds = make_dyno(seed=opts["seed"], perturb=opts["perturb"], ideal=opts["ideal"], noise=opts["noise"], name=ctx.name,
                    jobs=ctx.jobs, scheduler=ctx.scheduler, progress=ctx.progress)
@@ -16,6 +24,14 @@ def make(opts: dict, ctx: MakeContext) -> MadeDataset:
     return MadeDataset(ds, dyno_report.document(ds), dyno_report.metrics(ds),
                        [Check("steady_holds_settled", ok,
                               f"only {100 * share:.0f} % of the steady holds settled (needs {100 * dyno_report.SETTLED_SHARE:g} %)")])
+
+
+def _check(opts: dict) -> dict:
+    if opts.get("engine_change") is not None and not opts.get("calibration"):
+        raise ConfigError("--engine-change needs --calibration (the old calibration's calibration.json)")
+    if opts.get("calibration") and opts.get("engine_change") is None:
+        raise ConfigError("--calibration is for --engine-change only")
+    return opts
 
 
 MAKER = register_maker(DatasetMaker(
@@ -33,6 +49,12 @@ MAKER = register_maker(DatasetMaker(
                     "in [1-F, 1+F].", min=0.0, max=0.99),
         MakerOption("ideal", bool, False, "No rig effects (pipes, valve and thermocouple lags): the plant is the grey-box model."),
         MakerOption("noise", float, 1.0, "Scale of the sensor noise (1: 0.2 K and 0.5 % of flow; 0 turns it off).", min=0.0),
+        MakerOption("engine_change", float, None, "Instead of the campaigns: 10 minutes of closed-loop logs of an engine whose "
+                    "heat rejection (a1..a3) is scaled by F, under the old calibration (--calibration), with the speed and "
+                    "load variation the recalibration's RLS needs (§VI; e.g. 1.3).", min=0.01),
+        MakerOption("calibration", str, None, "With --engine-change: the old calibration (a calibration.json of "
+                    "`tmscal calibrate`) whose controller runs the new engine."),
     ),
+    check=_check,
     make=make,
 ))

@@ -1,0 +1,261 @@
+"""§VI: recalibration for a new engine from its closed-loop logs.
+
+The feedforward map is a function of the heat the engine rejects and of the flows
+(``svm.features = "heat_flow"``), not of the engine, so a new engine only needs its
+heat-rejection coefficients; with them the same map, fed the new engine's heat, gives the new
+feedforward, and the feedback is redesigned on the model with the new coefficients.
+
+The coefficients come from recursive least squares (44)-(45) on the engine block of the
+identified model, driven by what the logs measure: the engine inlet temperatures and flows,
+speed and load. With the flows given, the block is linear in its states and in the heat it
+receives, so its outlet temperatures are exactly affine in the coefficients::
+
+    T_out(t) = T_free(t) + Σ_k a_k φ_k(t)
+
+with ``T_free`` its response to the inlet temperatures and the fixed part of the heat (``a_0``,
+kept at the old engine's value, as the paper assumes) and ``φ_k`` its response to ``∂Q/∂a_k``
+(speed, load, their product) from rest. The block is taken from the model's own ``f``: its
+states keep their equations, and the states the recipe names as mixed into each loop's inlet
+are set to the measured inlet temperature (the inlet is a convex mix of them). The first
+``burn_in_s`` seconds, where the unknown initial block temperatures still matter, are left out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from tmscal.calibrate.rls import RecursiveLeastSquares, RLSResult
+from tmscal.errors import ConfigError, DataError
+from tmscal.models.protocol import Model
+from tmscal.models.simulate import choose_substeps
+
+
+@dataclass
+class EngineBlock:
+    """The engine block of a model, with the loops' inlet temperatures as inputs.
+
+    Attributes
+    ----------
+    model : Model
+    states : list of str
+        The block's states.
+    outputs : list of str
+        The loops' outlet-temperature states (among ``states``), one per loop.
+    coefficients : list of str
+        Parameter names of the coefficients identified (``a_k``).
+    f : casadi.Function
+        ``(x_E, T_in, d, p) -> dx_E/dt``.
+    """
+
+    model: Model
+    states: list[str]
+    outputs: list[str]
+    coefficients: list[str]
+    f: ca.Function
+    jac_x: ca.Function
+    jac_a: ca.Function
+
+    @classmethod
+    def of(cls, model: Model, states, outputs, inlet_states, coefficients) -> "EngineBlock":
+        names = model.state_names
+        pnames = [s.name for s in model.params]
+        missing = [n for n in list(states) + list(outputs) + [s for ss in inlet_states for s in ss] if n not in names]
+        missing += [c for c in coefficients if c not in pnames]
+        if missing:
+            raise ConfigError(f"engine block of model {model.name!r}: {missing} are not among its states or parameters")
+        iE = [names.index(n) for n in states]
+        xE, Tin = ca.SX.sym("xE", len(iE)), ca.SX.sym("Tin", len(inlet_states))
+        d, p = ca.SX.sym("d", model.nd), ca.SX.sym("p", len(pnames))
+        lo, hi = model.bounds("inputs")
+        u = ca.DM(np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0))
+        parts = [ca.SX(0.0)] * model.nx
+        for k, i in enumerate(iE):
+            parts[i] = xE[k]
+        for j, ss in enumerate(inlet_states):
+            for s in ss:
+                parts[names.index(s)] = Tin[j]
+        # the block's rows must not depend on the inputs once the inlet states are set (the inputs
+        # only act through the inlet mix): checked numerically below
+        x_full = ca.vertcat(*parts)
+        fE = model.f(x_full, u, d, p)[iE]
+        ut = ca.SX.sym("u", model.nu)
+        probe = ca.Function("probe", [xE, Tin, d, p, ut], [ca.jacobian(model.f(x_full, ut, d, p)[iE], ut)])
+        rng = np.random.default_rng(0)
+        J = np.asarray(probe(rng.uniform(60, 110, len(iE)), rng.uniform(60, 110, len(inlet_states)),
+                             np.where(np.isfinite(model.bounds("disturbances")[1]), 0.5 * model.bounds("disturbances")[1], 1.0),
+                             model.p, np.asarray(u).reshape(-1)))
+        if np.max(np.abs(J)) > 1e-9:
+            raise ConfigError(f"engine block of model {model.name!r}: its equations still depend on the inputs once the inlet "
+                              "states are set; [analysis] inlet_states must name every state mixed into each loop's inlet")
+        ia = [pnames.index(c) for c in coefficients]
+        f = ca.Function("engine_block", [xE, Tin, d, p], [fE])
+        jx = ca.Function("engine_block_jx", [xE, Tin, d, p], [ca.jacobian(fE, xE)])
+        ja = ca.Function("engine_block_ja", [xE, Tin, d, p], [ca.jacobian(fE, p)[:, ia]])
+        return cls(model, list(states), list(outputs), list(coefficients), f, jx, ja)
+
+    def simulate(self, t, T_in, D, p, x0) -> tuple[np.ndarray, np.ndarray]:
+        """Response and sensitivities over a log: ``(X (n, n_E), S (n, n_E, n_a + n_E))``.
+
+        RK4 with sub-steps from the fastest eigenvalue over the log. ``S[:, :, k]`` for
+        ``k < n_a`` is the response to coefficient ``k`` from rest, the last ``n_E`` columns the
+        response to the initial state (the block is affine in both)."""
+        n, nE, na = len(t), len(self.states), len(self.coefficients)
+        dt = float(t[1] - t[0])
+        X = np.empty((n, nE))
+        S = np.zeros((n, nE, na + nE))
+        x = np.asarray(x0, dtype=float).copy()
+        s = np.zeros((nE, na + nE))
+        s[:, na:] = np.eye(nE)
+        lam = []
+        for k in np.linspace(0, n - 1, min(n, 20)).astype(int):
+            lam.append(np.linalg.eigvals(np.asarray(self.jac_x(x, T_in[k], D[k], p))))
+        sub = choose_substeps(np.concatenate(lam), dt)
+        h = dt / sub
+
+        def rhs(xx, ss, k, frac):
+            # inlet temperatures are measured states of the loops: linear between samples;
+            # speed and load are set by the dyno: held
+            Ti = T_in[k] + frac * (T_in[min(k + 1, n - 1)] - T_in[k])
+            A = np.asarray(self.jac_x(xx, Ti, D[k], p))
+            B = np.asarray(self.jac_a(xx, Ti, D[k], p))
+            return np.asarray(self.f(xx, Ti, D[k], p)).reshape(-1), A @ ss + np.c_[B, np.zeros((nE, nE))]
+
+        for k in range(n):
+            X[k], S[k] = x, s
+            for j in range(sub):
+                a, b = j / sub, (j + 0.5) / sub
+                k1x, k1s = rhs(x, s, k, a)
+                k2x, k2s = rhs(x + h / 2 * k1x, s + h / 2 * k1s, k, b)
+                k3x, k3s = rhs(x + h / 2 * k2x, s + h / 2 * k2s, k, b)
+                k4x, k4s = rhs(x + h * k3x, s + h * k3s, k, (j + 1) / sub)
+                x = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
+                s = s + h / 6 * (k1s + 2 * k2s + 2 * k3s + k4s)
+        return X, S
+
+
+@dataclass
+class HeatRejectionFit:
+    """The identified coefficients with the estimator's record.
+
+    Attributes
+    ----------
+    coefficients : list of str
+    old, identified, std_error : ndarray, shape (n_a,)
+    sensor_lag : float
+        The thermocouple lag (s) the regression assumed, the one of least residual.
+    lag_residuals : dict of float to float
+        Residual RMS (K) of the batch fit per candidate lag.
+    rls : RLSResult
+    n_samples : int
+        Regression samples used (per outlet).
+    duration_s : float
+    """
+
+    coefficients: list[str]
+    old: np.ndarray
+    identified: np.ndarray
+    std_error: np.ndarray
+    sensor_lag: float
+    lag_residuals: dict
+    rls: RLSResult
+    n_samples: int
+    duration_s: float
+
+
+def sensor_lagged(S: np.ndarray, tau: float, dt: float) -> np.ndarray:
+    """A first-order lag (exact for signals held per sample) along axis 0, from the first value."""
+    if tau <= 0:
+        return S
+    a = np.exp(-dt / tau)
+    out = np.empty_like(S)
+    out[0] = S[0]
+    for k in range(1, len(S)):
+        out[k] = a * out[k - 1] + (1 - a) * S[k - 1]
+    return out
+
+
+def identify_heat_rejection(block: EngineBlock, cases, speed_index: int, burn_in_s: float = 60.0,
+                            settle_after_speed_s: float = 20.0, sensor_lags=(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0),
+                            forgetting: float = 1.0) -> HeatRejectionFit:
+    """RLS (44)-(45) for ``block.coefficients`` from logged cases.
+
+    * Each case's initial block temperatures (the block is never measured) are estimated with the
+      coefficients, as nuisance parameters: the block is affine in them too.
+    * The thermocouples lag the temperatures they log. The inlet's lag passes through the block
+      with it; the responses to the heat (and to the initial state) are lagged here by the same
+      first-order lag, whose time constant is the candidate of least batch residual.
+    * At a fixed speed the flows are fixed, the block is time-invariant and the lag commutes with
+      it: samples less than ``settle_after_speed_s`` after a speed change are left out, as are the
+      first ``burn_in_s`` of each case.
+
+    Parameters
+    ----------
+    cases : list of dict
+        Per case ``t`` (n,), ``T_in`` (n, n_loops) measured inlet temperatures, ``T_out``
+        (n, n_loops) measured outlet temperatures, ``d`` (n, n_d) the model's disturbances.
+    speed_index : int
+        Position of the engine speed among the disturbances.
+    """
+    m = block.model
+    p = m.p.copy()
+    pnames = [s.name for s in m.params]
+    ia = [pnames.index(c) for c in block.coefficients]
+    na, nE = len(ia), len(block.states)
+    old = p[ia].copy()
+    p_free = p.copy()
+    p_free[ia] = 0.0
+    iy = [block.states.index(o) for o in block.outputs]
+    n_par = na + nE * len(cases)
+    sims = []
+    for case in cases:
+        t, T_in, T_out, D = (np.asarray(case[k], dtype=float) for k in ("t", "T_in", "T_out", "d"))
+        if len(t) < 3:
+            raise DataError("recalibration: a case of fewer than 3 samples")
+        X, S = block.simulate(t, T_in, D, p_free, np.zeros(nE))
+        N = D[:, speed_index]
+        changes = np.flatnonzero(np.r_[False, np.diff(N) != 0])
+        last = np.full(len(t), t[0] - 1e9)
+        for k in changes:
+            last[k:] = t[k]
+        keep = (t - t[0] >= burn_in_s) & (t - last >= settle_after_speed_s)
+        if keep.sum() < n_par:
+            raise DataError(f"recalibration: only {int(keep.sum())} usable samples in a case of {t[-1] - t[0]:g} s "
+                            f"(burn-in {burn_in_s:g} s, {settle_after_speed_s:g} s after each speed change)")
+        sims.append((t, T_out, X, S, keep))
+
+    def system(tau):
+        rows_phi, rows_z = [], []
+        for c, (t, T_out, X, S, keep) in enumerate(sims):
+            dt = float(t[1] - t[0])
+            for j, i in enumerate(iy):
+                Sl = sensor_lagged(S[:, i, :], tau, dt)
+                phi = np.zeros((int(keep.sum()), n_par))
+                phi[:, :na] = Sl[keep, :na]
+                phi[:, na + nE * c : na + nE * (c + 1)] = Sl[keep, na:]
+                rows_z.append(T_out[keep, j] - X[keep, i])
+                rows_phi.append(phi)
+        return np.vstack(rows_phi), np.concatenate(rows_z)
+
+    residuals = {}
+    for tau in sensor_lags:
+        Phi, z = system(float(tau))
+        scale = _scale(Phi)
+        theta, *_ = np.linalg.lstsq(Phi / scale, z, rcond=None)
+        residuals[float(tau)] = float(np.sqrt(np.mean((z - (Phi / scale) @ theta) ** 2)))
+    tau = min(residuals, key=residuals.get)
+    Phi, z = system(tau)
+    scale = _scale(Phi)
+    x_starts = np.concatenate([np.full(nE, float(np.mean(s[1][0]))) for s in sims])
+    est = RecursiveLeastSquares(n_par, forgetting=forgetting, p0=1e4, theta0=np.r_[old, x_starts] * scale)
+    res = est.run(Phi / scale, z)
+    theta, se = res.theta / scale, res.std_error / scale
+    dur = float(sum(s[0][-1] - s[0][0] for s in sims))
+    return HeatRejectionFit(list(block.coefficients), old, theta[:na], se[:na], tau, residuals, res, len(z) // len(iy), dur)
+
+
+def _scale(Phi):
+    s = np.sqrt(np.mean(Phi**2, axis=0))
+    return np.where(s > 0, s, 1.0)
