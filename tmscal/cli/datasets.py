@@ -97,7 +97,8 @@ def show(name: str = typer.Argument(..., help="Dataset name."), store_dir: Path 
     total = sum(g["samples"] for g in gaps.values())
     out.print(f"gaps filled: {sum(g['gaps'] for g in gaps.values())} gaps, {total} samples" if gaps else "gaps filled: none")
     if prov.get("resampling"):
-        out.print(f"resampled on a {prov['resampling']['step']:g} s step")
+        out.print(f"resampled on a {prov['resampling']['step']:g} s step"
+                  + (f" ({prov['resampling']['reason']})" if prov["resampling"].get("reason") else ""))
     for s in prov.get("sources", []):
         out.print(f"source {s.get('path', s.get('file'))}  sha256 {s.get('sha256')}")
     if prov.get("command_line"):

@@ -69,4 +69,7 @@ def ingest(
         console.print(
             f"dataset {dataset}: {ds.n_cases} case(s), {len(ds.table)} samples, {len(ds.channels)} channels -> {path}"
         )
+        reason = (ds.provenance["resampling"] or {}).get("reason")
+        if reason:
+            console.print(f"note: {reason}")
     finish(run, "ok", quiet=quiet)

@@ -152,7 +152,35 @@ def ingest(
                 cmap = _auto_map(raw, case_column)
             blocks.append(_block(raw, cmap, case_column, step, max_gap, multi_file=len(sources) > 1))
             advance(1)
-    return _assemble(name, blocks, cmap, step, max_gap, case_column, command_line)
+    jitter = None if step is not None else _jitter(blocks)
+    if jitter is not None:  # read again, resampled (the first pass consumed the raw columns)
+        step, reason = jitter
+        blocks = [_block(_read(path, cmap, case_column, sep, decimal), cmap, case_column, step, max_gap,
+                         multi_file=len(sources) > 1) for path in sources]
+    ds = _assemble(name, blocks, cmap, step, max_gap, case_column, command_line)
+    if jitter is not None:
+        ds.provenance["resampling"]["reason"] = reason
+    return ds
+
+
+JITTER_TOLERANCE = 0.05
+"""A time base whose steps all lie within this fraction of their median is *jittered* (a logger
+that samples at about a fixed rate) and is resampled on the median step, rounded to three
+significant digits, with a note; a more irregular one is kept as it is."""
+
+
+def _jitter(blocks: list[_Block]) -> tuple[float, str] | None:
+    """The step to resample a jittered recording on, and the note saying so (None: uniform or irregular)."""
+    steps = [np.diff(b.t)[b.case[1:] == b.case[:-1]] for b in blocks]
+    d = np.concatenate(steps) if steps else np.array([])
+    if not d.size or all(_uniform_step(b.case, b.t) is not None for b in blocks):
+        return None
+    med = float(np.median(d))
+    if not med > 0 or np.max(np.abs(d - med)) > JITTER_TOLERANCE * med:
+        return None
+    step = float(f"{med:.3g}")
+    return step, (f"the time steps vary from {d.min():.6g} to {d.max():.6g} s (jitter of at most {JITTER_TOLERANCE:.0%} "
+                  f"around {med:.6g} s): resampled on a {step:g} s step; pass --resample STEP to choose the step")
 
 
 def ingest_to_store(sources, *, name: str, store=None, force: bool = False, **options) -> tuple[Dataset, Path]:

@@ -95,7 +95,8 @@ def ingest_report(ds: Dataset) -> Document:
         "Resampling",
         "Not resampled: every channel is on the time base it was recorded on." if not resampling else
         f"Every channel resampled on a {resampling['step']:g} s step: upsampling interpolates linearly "
-        f"(hold channels take the previous value), downsampling averages each bin [t - step/2, t + step/2).",
+        f"(hold channels take the previous value), downsampling averages each bin [t - step/2, t + step/2)."
+        + (f" Why: {resampling['reason']}." if resampling and resampling.get("reason") else ""),
     )
     if resampling:
         resampled.tables.append(Table(

@@ -1,23 +1,104 @@
-"""Free runs of identified models over pieces, and the errors tmscal reports for them.
+"""Free runs of identified models over pieces, the divergence judgement, and the errors tmscal
+reports for them (for every identify kind).
 
-A *switched* model is a dict ``{group: SindyModel}`` with the case attribute that selects the
-group (``None`` for a single global model). Every free run starts from the piece's first
-filtered state, takes its measured inputs and disturbances, and is compared with the **raw**
-measurements. A run that diverges (leaves the state bounds, or becomes non-finite) counts as
-diverged and is left out of the error pools.
+A fitted model is anything with ``to_model(name) -> Model`` (or a
+:class:`~tmscal.models.protocol.Model` itself); its output map ``h`` must give the recipe's
+states and outputs **by name** (it may have more outputs, and latent states of its own). A
+*switched* model set is a dict ``{group: model}`` with the case attribute that selects the
+group (``None`` for a single global model).
+
+Every free run starts from the piece's first **filtered** state (``initial = "raw"``: its first
+raw sample), takes its measured inputs and disturbances, and is compared with the **raw**
+measurements. A run **diverges** when a state or output becomes non-finite, or leaves its
+divergence bounds (:func:`divergence_bounds`), widened to hold the piece's own measurements;
+a diverged run is left out of the error pools.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from tmscal import metrics as M
-from tmscal.data.units import UNITS
-from tmscal.identify.pieces import Piece
-from tmscal.identify.sindy_model import SindyModel
+from tmscal.data import units as UN
+from tmscal.identify.pieces import Piece, Roles
+from tmscal.models.protocol import Model
 from tmscal.models.simulate import simulate
+
+DIVERGENCE_MARGIN = 1.0
+"""A channel's divergence bounds reach this many spans (max - min of the fitted data) beyond
+its fitted range."""
+
+PHYSICAL_LIMITS = {"temperature": (-273.15, math.inf)}
+"""Limits no channel of a quantity can pass, in the quantity's canonical unit."""
+
+
+def physical_limits(unit: str) -> tuple[float, float]:
+    """The physical limits of a channel in ``unit`` (unbounded for quantities without any)."""
+    u = UN.UNITS.get(unit)
+    if u is None or u.quantity not in PHYSICAL_LIMITS:
+        return -math.inf, math.inf
+    return tuple((c - u.offset) / u.scale for c in PHYSICAL_LIMITS[u.quantity])
+
+
+@dataclass(frozen=True)
+class Bound:
+    """A channel's divergence bounds and the fitted range they come from."""
+
+    lower: float
+    upper: float
+    data_min: float
+    data_max: float
+
+    @property
+    def span(self) -> float:
+        return self.data_max - self.data_min
+
+    def widened(self, values: np.ndarray, margin: float = DIVERGENCE_MARGIN) -> tuple[float, float]:
+        """The bounds widened to hold ``values`` (a piece's own measurements) by ``margin`` spans."""
+        if not values.size:
+            return self.lower, self.upper
+        s = _span(self.data_min, self.data_max)
+        return min(self.lower, float(values.min()) - margin * s), max(self.upper, float(values.max()) + margin * s)
+
+    def to_dict(self) -> dict:
+        return {"lower": self.lower, "upper": self.upper, "data_min": self.data_min, "data_max": self.data_max}
+
+
+def _span(lo: float, hi: float) -> float:
+    """The range, or for a constant channel a tenth of its magnitude (at least 1)."""
+    return hi - lo if hi > lo else max(abs(hi), 1.0) * 0.1
+
+
+def divergence_bounds(pieces: list[Piece], roles: Roles, units: dict, margin: float = DIVERGENCE_MARGIN) -> dict[str, Bound]:
+    """Per state and output, ``[min - margin·span, max + margin·span]`` of the raw measurements
+    of ``pieces`` (the data the model is fitted on), within the unit's physical limits."""
+    out = {}
+    for names, attr in ((roles.states, "x_raw"), (roles.outputs, "y_raw")):
+        if not names or not pieces:
+            continue
+        A = np.vstack([getattr(p, attr) for p in pieces])
+        for k, c in enumerate(names):
+            lo, hi = float(A[:, k].min()), float(A[:, k].max())
+            s = _span(lo, hi)
+            plo, phi = physical_limits(units.get(c, ""))
+            out[c] = Bound(max(lo - margin * s, plo), min(hi + margin * s, phi), lo, hi)
+    return out
+
+
+@dataclass(frozen=True)
+class Judge:
+    """What a free run is judged with: the recipe's channels and units, the divergence bounds,
+    and where a run starts (``"filtered"`` or ``"raw"`` first sample)."""
+
+    roles: Roles
+    units: dict
+    bounds: dict = field(default_factory=dict)
+    initial: str = "filtered"
+    margin: float = DIVERGENCE_MARGIN
+
 
 @dataclass
 class FreeRun:
@@ -30,13 +111,14 @@ class FreeRun:
     x: np.ndarray | None = None
     y: np.ndarray | None = None
     deriv_sse: np.ndarray | None = None  # per state, Σ (f(x, u, d) - ẋ)² over the piece
+    message: str = ""
 
     @property
     def ok(self) -> bool:
         return self.status == "ok"
 
 
-def model_for(models: dict, attribute: str | None, piece: Piece) -> SindyModel:
+def model_for(models: dict, attribute: str | None, piece: Piece):
     """The model of a switched set that applies to ``piece`` (the global one without an attribute)."""
     if attribute is None or None in models:
         return models[None]
@@ -46,27 +128,70 @@ def model_for(models: dict, attribute: str | None, piece: Piece) -> SindyModel:
     return models[key]
 
 
+def as_model(model) -> Model:
+    """The protocol form of a fitted model."""
+    return model if isinstance(model, Model) else model.to_model("free_run")
+
+
 def free_run_batch(job: tuple) -> list[FreeRun]:
-    """Free runs of ``job = (model, pieces)`` or ``(model, pieces, with_derivatives)`` (module-level,
-    for the executor; the model's CasADi form is built once per batch)."""
-    model, pieces, *rest = job
-    m = model.to_model("free_run")
-    return [free_run(model, p, m, with_derivatives=bool(rest and rest[0])) for p in pieces]
+    """Free runs of ``job = (model, pieces, judge)`` or ``(model, pieces, judge, with_derivatives)``
+    (module-level, for the executor; the model's CasADi form is built once per batch)."""
+    model, pieces, judge, *rest = job
+    m = as_model(model)
+    return [free_run(model, p, judge, m, with_derivatives=bool(rest and rest[0])) for p in pieces]
 
 
-def free_run(model: SindyModel, piece: Piece, m=None, *, with_derivatives: bool = False) -> FreeRun:
-    """Free run of one piece (``m``: the model's CasADi form, if already built); with
-    ``with_derivatives`` also the right-hand side's squared error against the derivative estimates
-    (for the reported sets only: the sweep's many free runs do not need it)."""
-    m = m if m is not None else model.to_model("free_run")
-    res = simulate(m, piece.t, piece.x[0], piece.u, piece.d)
+def free_run(model, piece: Piece, judge: Judge, m: Model | None = None, *, with_derivatives: bool = False) -> FreeRun:
+    """Free run of one piece (``m``: the model's protocol form, if already built).
+
+    The model's states start at the piece's first filtered (or raw) sample of the recipe's
+    states; a model with states of its own beyond them starts those at its ``x0`` hint
+    (``model.meta["x0"]``, else 0). With ``with_derivatives`` and a model with ``rhs``, also the
+    right-hand side's squared error against the derivative estimates (for the reported sets).
+    """
+    m = m if m is not None else as_model(model)
+    roles = judge.roles
+    x_start = piece.x[0] if judge.initial == "filtered" else piece.x_raw[0]
+    x0 = _initial_state(m, roles, x_start)
     deriv = None
-    if with_derivatives and piece.x_dot is not None:
+    if with_derivatives and piece.x_dot is not None and hasattr(model, "rhs"):
         deriv = np.sum((model.rhs(piece.x, piece.u, piece.d) - piece.x_dot) ** 2, axis=0)
+    res = simulate(m, piece.t, x0, piece.u, piece.d, check_bounds=False)
     if not res.success:
-        return FreeRun(piece.name, res.status, res.t_diverged, res.state_diverged, deriv_sse=deriv)
-    y = model.algebraic(res.x, piece.u, piece.d)
-    return FreeRun(piece.name, "ok", x=res.x, y=y, deriv_sse=deriv)
+        return FreeRun(piece.name, res.status, res.t_diverged, res.state_diverged, deriv_sse=deriv, message=res.message)
+    names = m.output_names
+    x = res.y[:, [names.index(c) for c in roles.states]]
+    y = res.y[:, [names.index(c) for c in roles.outputs]]
+    for sim, raw, chans in ((x, piece.x_raw, roles.states), (y, piece.y_raw, roles.outputs)):
+        for k, c in enumerate(chans):
+            b = judge.bounds.get(c)
+            lo, hi = b.widened(raw[:, k], judge.margin) if b is not None else (-math.inf, math.inf)
+            bad = np.flatnonzero(~np.isfinite(sim[:, k]) | (sim[:, k] < lo) | (sim[:, k] > hi))
+            if bad.size:
+                i = int(bad[0])
+                why = f"{c!r} = {sim[i, k]:.6g} left its bounds [{lo:.6g}, {hi:.6g}] at t = {piece.t[i]:g} s"
+                return FreeRun(piece.name, "diverged", float(piece.t[i]), c, deriv_sse=deriv, message=why)
+    return FreeRun(piece.name, "ok", x=x, y=y, deriv_sse=deriv)
+
+
+def _initial_state(m: Model, roles: Roles, x_start: np.ndarray) -> np.ndarray:
+    """The model's initial state: the recipe's states by name, the model's own others from its hint."""
+    hint = np.asarray(m.meta.get("x0", np.zeros(m.nx)), dtype=float).reshape(-1)
+    x0 = hint.copy() if hint.size == m.nx else np.zeros(m.nx)
+    names = m.state_names
+    for k, c in enumerate(roles.states):
+        if c in names:
+            x0[names.index(c)] = x_start[k]
+    return x0
+
+
+def with_bounds(m: Model, bounds: dict) -> Model:
+    """``m`` with the divergence bounds as its states' and outputs' bounds (same ``f`` and ``h``)."""
+    def sig(s):
+        b = bounds.get(s.name)
+        return s if b is None else replace(s, lower=b.lower, upper=b.upper)
+
+    return replace(m, states=tuple(sig(s) for s in m.states), outputs=tuple(sig(s) for s in m.outputs))
 
 
 @dataclass
@@ -79,14 +204,22 @@ class SetErrors:
         Piece names.
     status : list of str
     rmse : dict
-        Channel -> RMSE pooled over the pieces that did not diverge (NaN if all did).
+        Channel -> RMSE pooled over the pieces that did not diverge (NaN if all did), in the
+        channel's unit.
+    nrmse : dict
+        Channel -> RMSE over the range (max - min) of the measurements pooled.
     smape : dict
-        Channel -> SMAPE (%) pooled likewise (temperatures in K, flows with their floor).
+        Channel -> SMAPE (%) pooled likewise (temperatures in K, flows with their floor);
+        None for a channel whose measurements change sign (SMAPE means nothing there).
     case_rmse : ndarray, shape (n_pieces, n_channels)
         Per piece and channel, NaN where diverged.
     deriv_rmse : dict
         State -> RMSE of the fitted right-hand side against the derivative estimates.
     channels : list of str
+    diverged : list of str
+        Names of the pieces whose free run diverged.
+    messages : dict
+        Piece name -> why its run diverged.
     """
 
     names: list
@@ -97,14 +230,24 @@ class SetErrors:
     deriv_rmse: dict
     channels: list
     diverged: list = field(default_factory=list)
+    nrmse: dict = field(default_factory=dict)
+    messages: dict = field(default_factory=dict)
 
     @property
     def n_diverged(self) -> int:
         return len(self.diverged)
 
 
-def errors(pieces: list[Piece], runs: list[FreeRun], states: list[str], outputs: list[str], units: dict) -> SetErrors:
+def keeps_sign(values: np.ndarray, unit: str) -> bool:
+    """Whether SMAPE means something for ``values``: a temperature (taken in K), or values of one sign."""
+    if UN.UNITS.get(unit) is not None and UN.UNITS[unit].quantity == "temperature":
+        return True
+    return bool(np.all(values > 0) or np.all(values < 0))
+
+
+def errors(pieces: list[Piece], runs: list[FreeRun], judge: Judge) -> SetErrors:
     """Pool free-run errors of ``runs`` against the raw measurements of ``pieces``."""
+    states, outputs, units = judge.roles.states, judge.roles.outputs, judge.units
     channels = [*states, *outputs]
     case_rmse = np.full((len(pieces), len(channels)), np.nan)
     true, pred = [], []
@@ -119,18 +262,27 @@ def errors(pieces: list[Piece], runs: list[FreeRun], states: list[str], outputs:
         case_rmse[i] = np.sqrt(np.mean((a - b) ** 2, axis=0))
         true.append(a)
         pred.append(b)
-    rmse, smape = {}, {}
+    rmse, nrmse, smape = {}, {}, {}
     if true:
         A, B = np.vstack(true), np.vstack(pred)
         for k, c in enumerate(channels):
             rmse[c] = float(M.rmse(A[:, k], B[:, k]))
-            smape[c] = float(M.smape_for_unit(A[:, k], B[:, k], units[c])) if units[c] in UNITS else float(M.smape(A[:, k], B[:, k]))
+            rng = float(A[:, k].max() - A[:, k].min())
+            nrmse[c] = rmse[c] / rng if rng > 0 else float("nan")
+            if not keeps_sign(A[:, k], units[c]):
+                smape[c] = None
+            elif units[c] in UN.UNITS:
+                smape[c] = float(M.smape_for_unit(A[:, k], B[:, k], units[c]))
+            else:
+                smape[c] = float(M.smape(A[:, k], B[:, k]))
     else:
         rmse = {c: float("nan") for c in channels}
+        nrmse = {c: float("nan") for c in channels}
         smape = {c: float("nan") for c in channels}
     deriv = {s: float(np.sqrt(dsse[j] / dn)) if dn else float("nan") for j, s in enumerate(states)}
     return SetErrors([p.name for p in pieces], [r.status for r in runs], rmse, smape, case_rmse, deriv, channels,
-                     [p.name for p, r in zip(pieces, runs) if not r.ok])
+                     [p.name for p, r in zip(pieces, runs) if not r.ok], nrmse,
+                     {p.name: r.message for p, r in zip(pieces, runs) if not r.ok})
 
 
 def score(err: SetErrors, scale: dict) -> float:
@@ -139,41 +291,21 @@ def score(err: SetErrors, scale: dict) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def decoupled(model: SindyModel, j: int) -> SindyModel:
-    """State ``j``'s equation alone, the other states read as measured disturbances."""
-    others = [s for k, s in enumerate(model.states) if k != j]
-    return SindyModel(
-        terms=model.terms, coef=model.coef[:, [j]], active=model.active[:, [j]], states=[model.states[j]],
-        inputs=model.inputs, disturbances=[*others, *model.disturbances], outputs=model.outputs,
-        output_terms=model.output_terms, output_coef=model.output_coef, output_active=model.output_active,
-        rescales=model.rescales,
-    )
-
-
-def decoupled_rmse(model: SindyModel, pieces: list[Piece]) -> np.ndarray:
-    """Per state, the free-run RMSE of its equation alone (other states measured), pooled over
-    ``pieces``; ``inf`` where it diverges on any piece.
-
-    This scores each state's equation on simulation error without the others' errors feeding
-    in, so a λ can be chosen per state.
-
-    Returns
-    -------
-    ndarray, shape (n_x,)
-    """
-    n_x = len(model.states)
-    out = np.zeros(n_x)
-    for j in range(n_x):
-        sub = decoupled(model, j)
-        m = sub.to_model(f"decoupled_{model.state_names[j]}")
-        others = [k for k in range(n_x) if k != j]
-        sse, n = 0.0, 0
-        for p in pieces:
-            res = simulate(m, p.t, p.x[:1, j], p.u, np.hstack([p.x[:, others], p.d]))
-            if not res.success:
-                sse = np.inf
-                break
-            sse += float(np.sum((res.x[:, 0] - p.x_raw[:, j]) ** 2))
-            n += p.n
-        out[j] = np.sqrt(sse / n) if np.isfinite(sse) and n else np.inf
-    return out
+def evaluate_set(models: dict, attribute: str | None, pieces: list[Piece], judge: Judge, executor, progress=None,
+                 label: str = "free run") -> SetErrors:
+    """Free-run every piece with the model of its group (in parallel batches) and pool the errors."""
+    groups: dict = {}
+    for i, p in enumerate(pieces):
+        groups.setdefault(id(model_for(models, attribute, p)), []).append(i)
+    jobs, order = [], []
+    n_batches = max(1, 2 * executor.jobs)
+    for idx in groups.values():
+        m = model_for(models, attribute, pieces[idx[0]])
+        for chunk in np.array_split(np.array(idx), min(n_batches, len(idx))):
+            jobs.append((m, [pieces[i] for i in chunk], judge, True))
+            order += list(chunk)
+    runs_nested = executor.map(free_run_batch, jobs, progress, label)
+    runs = [None] * len(pieces)
+    for i, r in zip(order, (r for batch in runs_nested for r in batch)):
+        runs[i] = r
+    return errors(pieces, runs, judge)

@@ -14,7 +14,7 @@ import numpy as np
 from tmscal.data.dataset import Dataset
 from tmscal.errors import ConfigError, DataError
 from tmscal.identify.splits import SETS, split_cases, split_time
-from tmscal.signals.derivatives import differentiate
+from tmscal.signals.derivatives import METHOD_OPTIONS, differentiate
 from tmscal.signals.filters import moving_average
 
 
@@ -42,7 +42,7 @@ class Piece:
     attrs : dict
         The case's attributes (configuration, climate, ...).
     t : ndarray, shape (n,)
-        Seconds from the piece's start.
+        Seconds from the piece's start (``t_start + t`` is the time in its case).
     x_raw, x : ndarray, shape (n, n_x)
         Measured and filtered states.
     x_dot : ndarray, shape (n, n_x)
@@ -66,6 +66,7 @@ class Piece:
     x_dot: np.ndarray = field(default=None)
     y: np.ndarray = field(default=None)
     u_cmd: np.ndarray = field(default=None)
+    t_start: float = 0.0  # s from the case's start to the piece's first sample (the recording's own time axis)
 
     @property
     def n(self) -> int:
@@ -75,7 +76,8 @@ class Piece:
 def resolve_roles(ds: Dataset, overrides) -> Roles:
     """The recipe's channel roles, each defaulting to the dataset's channels of that role
     (less those the recipe names for another role: ``states = ["y"]`` takes a measured output
-    ``y`` as the state).
+    ``y`` as the state). A dataset with no state and neither states nor outputs named in the
+    recipe has its outputs taken as the states.
 
     Raises
     ------
@@ -89,6 +91,9 @@ def resolve_roles(ds: Dataset, overrides) -> Roles:
         given = getattr(overrides, role)
         # a channel the recipe gives a role explicitly leaves its dataset role's default list
         out[role] = list(given) if given is not None else [n for n in ds.names_by_role(ds_role) if n not in explicit]
+    if not out["states"] and overrides.states is None and overrides.outputs is None and out["outputs"]:
+        # a recording of inputs and measured outputs only: the outputs are what the model simulates
+        out["states"], out["outputs"] = out["outputs"], []
     roles = Roles(**out)
     names = roles.all
     missing = [n for n in names if n not in ds.channel_names]
@@ -114,7 +119,28 @@ def _piece(ds: Dataset, roles: Roles, sl: slice, name: str, attrs: dict) -> Piec
             raise DataError(f"dataset {ds.name!r}, case {name!r}: channel {names[c]!r} is not finite at row {r}")
         arrays.append(a)
     t = block["t"].to_numpy(dtype=float)
-    return Piece(name, dict(attrs), t - t[0], *arrays)
+    return Piece(name, dict(attrs), t - t[0], *arrays, t_start=float(t[0]))
+
+
+def copy_raw(pieces: list[Piece]) -> list[Piece]:
+    """New pieces over the same raw arrays, without the filtered states, derivatives and lags
+    (a second fit of the same data with other settings)."""
+    return [Piece(p.name, dict(p.attrs), p.t, p.x_raw, p.u if p.u_cmd is None else p.u_cmd, p.d, p.y_raw, t_start=p.t_start)
+            for p in pieces]
+
+
+def check_uniform(ds: Dataset) -> None:
+    """Raise :class:`DataError` unless every case is sampled on one uniform step."""
+    if ds.dt is not None:
+        return
+    for cid, sl in zip(ds.case_ids(), ds.case_slices()):
+        d = np.diff(ds.table["t"].to_numpy()[sl])
+        if d.size and d.max() - d.min() > 1e-6 * np.median(d):
+            raise DataError(
+                f"dataset {ds.name!r}, case {cid}: the sample times are not uniform (steps from {d.min():.6g} to "
+                f"{d.max():.6g} s); identification needs one step: ingest again with --resample STEP "
+                f"(e.g. --resample {float(np.median(d)):.3g}s)"
+            )
 
 
 def _attrs(ds: Dataset) -> list[dict]:
@@ -132,6 +158,7 @@ def cut(ds: Dataset, roles: Roles, split, seed: int) -> dict[str, list[Piece]]:
     ``split.by = "case"`` deals whole cases (:func:`split_cases`); ``"time"`` cuts every case
     at the fractions of its length (:func:`split_time`).
     """
+    check_uniform(ds)
     pieces: dict[str, list[Piece]] = {s: [] for s in SETS}
     case_ids, attrs, slices = ds.case_ids(), _attrs(ds), ds.case_slices()
     if split.by == "case":
@@ -156,9 +183,12 @@ def preprocess(pieces: list[Piece], roles: Roles, filt, deriv) -> None:
     if unknown:
         raise ConfigError(f"filter.channels {sorted(unknown)} are not states or outputs of the recipe")
 
-    def smooth(a, names):
+    def smooth(a, names, piece):
         if filt.kind == "none" or filt.window == 1 or a.shape[1] == 0:
             return a.copy()
+        if filt.window > len(a):
+            raise DataError(f"piece {piece.name!r} has {len(a)} samples, fewer than filter.window = {filt.window}; "
+                            "lower filter.window or set it to \"auto\"")
         out = a.copy()
         cols = [k for k, n in enumerate(names) if n in targets]
         if cols:
@@ -166,9 +196,12 @@ def preprocess(pieces: list[Piece], roles: Roles, filt, deriv) -> None:
         return out
 
     for p in pieces:
-        p.x = smooth(p.x_raw, roles.states)
-        p.y = smooth(p.y_raw, roles.outputs)
+        p.x = smooth(p.x_raw, roles.states, p)
+        p.y = smooth(p.y_raw, roles.outputs, p)
         try:
             p.x_dot = differentiate(p.x, p.t, deriv.method, **deriv.options)
         except ValueError as exc:
-            raise DataError(f"piece {p.name!r}: {exc}") from None
+            keys = ", ".join(f"derivatives.options.{k}" for k in METHOD_OPTIONS.get(deriv.method, {})) or "derivatives.options"
+            raise DataError(f"piece {p.name!r} ({p.n} samples): {exc}; change derivatives.method or {keys} "
+                            "(a window_length of \"auto\" fits it to the data), or give the piece more samples "
+                            "(split.fractions)") from None

@@ -1,34 +1,46 @@
-"""``tmscal identify`` with ``kind = "sindy"``: the thesis's pipeline, with stability-aware selection
-and simulation-error refinement.
+"""``tmscal identify`` with ``kind = "sindy"``: the thesis's pipeline, with stability-aware selection,
+simulation-error refinement, a refit on train + validation, and a ladder of structures.
 
 Stages (each with a progress bar): cut the dataset into train / validation / test pieces;
-filter and differentiate each piece; find fixed relations among the outputs; fit the output
-equations; sweep λ for the state equations; refine each λ's model on training segments;
-free-run every validation piece with the sparse and the refined model of each λ; select, among
-the models that diverge on **no** validation piece, the one with the least validation error
-(fewer terms on a tie); do the same per configuration when the recipe asks, and keep the
-better of global and switched models; free-run the test pieces, and the pieces of the
-``[evaluate]`` datasets. Test errors are reported, never used to choose.
+read the data's scales and set what the recipe leaves ``"auto"`` (:mod:`tmscal.identify.scales`);
+then for each rung of the recipe's ``[[ladder]]`` (or the recipe alone): filter and
+differentiate each piece; find fixed relations among the outputs; choose the actuator lags;
+fit the output equations; sweep λ for the state equations; refine the best λ's model on
+free-run error over training segments; free-run every validation piece with each model;
+select, among the models that diverge on **no** validation piece, the one with the least
+validation error (fewer terms on a tie); do the same per configuration when the recipe asks,
+and keep the better of global and switched models. The rung of least validation error wins;
+its chosen structure (λ, stage, lags) is fitted again on train + validation (``split.refit``),
+and the test pieces are free-run only then. Test errors are reported, never used to choose.
+
+Whatever failed or was replaced on the way is an :class:`IdentifyWarning` of the result (the runner
+hands each to ``ctx.warn``): a selected model that diverges, a failed refinement or lag choice,
+a failed comparison.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from tmscal.data import store
 from tmscal.errors import ConfigError, TmscalError
 from tmscal.identify import evaluate as E
+from tmscal.identify import scales as SC
 from tmscal.identify import structure as S
-from tmscal.identify.input_lags import apply_lags, choose_lags
-from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles, whole_cases
 from tmscal.identify.estimate import Case
+from tmscal.identify.input_lags import apply_lags, choose_lags
+from tmscal.identify.pieces import Piece, copy_raw, cut, preprocess, resolve_roles, whole_cases
 from tmscal.identify.refine import refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
-from tmscal.identify.sparse_fit import FitSetup, build_library, canonical_units, fit_models, is_flow, is_temperature, rescales_for
+from tmscal.identify.sparse_fit import (
+    FitSetup, build_library, canonical_units, fit_models, physics_families, relaxation_start, rescales_for,
+)
+from tmscal.identify.summary import baselines, set_summary, worst_of
+from tmscal.models.simulate import simulate
 from tmscal.parallel import Executor
 from tmscal.progress import of
 from tmscal.recipes import runner, set_dotted
@@ -46,12 +58,21 @@ on validation (more conditions seen than validation alone holds)."""
 
 
 @dataclass
+class IdentifyWarning:
+    """Something that failed, was skipped or replaced: ``degrades`` when it changes what the user gets."""
+
+    code: str
+    message: str
+    degrades: bool = True
+
+
+@dataclass
 class Option:
     """One model of the sweep for one group: a λ, sparse or refined, and its validation errors."""
 
     group: object
     threshold: float
-    stage: str  # "sparse" | "per-state λ" | "refined"
+    stage: str  # "sparse" | "per-state λ" | "refined" (| "global ..." in a switched set)
     model: SindyModel
     runs: list
     n_diverged: int
@@ -88,6 +109,31 @@ class Selection:
 
 
 @dataclass
+class Fitted:
+    """One recipe (or ladder rung) fitted and selected on validation, before the refit."""
+
+    recipe: SindyRecipe
+    pieces: dict
+    setup: FitSetup
+    judge: E.Judge
+    sweep: list
+    candidates: list
+    selected: Selection
+    attribute: str | None
+    out_thr: dict
+    scale: dict
+    input_lags: dict
+    lag_history: list
+    relations: list
+    correlation: tuple | None
+    reduction: object
+    auto: dict
+    stage_s: dict
+    warnings: list
+    tau: float  # the slowest time constant of the data (s): the relaxation start's
+
+
+@dataclass
 class SindyResult:
     """Everything a SINDy run found (the report and the metrics are built from it)."""
 
@@ -102,6 +148,8 @@ class SindyResult:
     selected: Selection
     attribute: str | None
     sets: dict  # "train" / "validation" / "test" -> SetErrors
+    final: dict = field(default_factory=dict)  # group -> the model used for test (refitted)
+    judge: E.Judge | None = None
     extrapolation: dict = field(default_factory=dict)
     comparison: list = field(default_factory=list)
     relations: list = field(default_factory=list)
@@ -112,24 +160,75 @@ class SindyResult:
     state_scale: dict = field(default_factory=dict)
     input_lags: dict = field(default_factory=dict)  # channel -> τ (s) the model's inputs are lagged by
     lag_history: list = field(default_factory=list)
+    scales: SC.Scales | None = None
+    auto: dict = field(default_factory=dict)  # recipe key -> the value read from the data
+    ladder: list = field(default_factory=list)  # one row per rung
+    refit: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    baselines: dict = field(default_factory=dict)  # channel -> {baseline: test RMSE}
+
+
+# --- SINDy's decoupled per-state free runs ----------------------------------------------------
+def decoupled(model: SindyModel, j: int) -> SindyModel:
+    """State ``j``'s equation alone, the other states read as measured disturbances."""
+    others = [s for k, s in enumerate(model.states) if k != j]
+    return SindyModel(
+        terms=model.terms, coef=model.coef[:, [j]], active=model.active[:, [j]], states=[model.states[j]],
+        inputs=model.inputs, disturbances=[*others, *model.disturbances], outputs=model.outputs,
+        output_terms=model.output_terms, output_coef=model.output_coef, output_active=model.output_active,
+        rescales=model.rescales,
+    )
+
+
+def decoupled_rmse(model: SindyModel, pieces: list[Piece]) -> np.ndarray:
+    """Per state, the free-run RMSE of its equation alone (other states measured), pooled over
+    ``pieces``; ``inf`` where it diverges on any piece (so a λ can be chosen per state).
+
+    Returns
+    -------
+    ndarray, shape (n_x,)
+    """
+    n_x = len(model.states)
+    out = np.zeros(n_x)
+    for j in range(n_x):
+        sub = decoupled(model, j)
+        m = sub.to_model(f"decoupled_{model.state_names[j]}")
+        others = [k for k in range(n_x) if k != j]
+        sse, n = 0.0, 0
+        for p in pieces:
+            res = simulate(m, p.t, p.x[:1, j], p.u, np.hstack([p.x[:, others], p.d]))
+            if not res.success:
+                sse = np.inf
+                break
+            sse += float(np.sum((res.x[:, 0] - p.x_raw[:, j]) ** 2))
+            n += p.n
+        out[j] = np.sqrt(sse / n) if np.isfinite(sse) and n else np.inf
+    return out
 
 
 def _validate(job: tuple) -> tuple[list, np.ndarray, int]:
     """Full free runs of the validation pieces, each state's decoupled free-run RMSE, and the
     number of divergences on the training pieces given."""
-    model, validation, train = job
-    return E.free_run_batch((model, validation)), E.decoupled_rmse(model, validation), _divergences(model, train)
+    model, validation, train, judge = job
+    return E.free_run_batch((model, validation, judge)), decoupled_rmse(model, validation), _divergences(model, train, judge)
 
 
-def _divergences(model: SindyModel, pieces: list[Piece]) -> int:
-    return sum(not r.ok for r in E.free_run_batch((model, pieces)))
+def _divergences(model: SindyModel, pieces: list[Piece], judge) -> int:
+    return sum(not r.ok for r in E.free_run_batch((model, pieces, judge)))
 
 
+# --- refinement -------------------------------------------------------------------------------
 def _refine(model: SindyModel, cases: list[Case], spec, seed: int):
     """:func:`~tmscal.identify.refine.refine` with the recipe's settings (segments in seconds)."""
     dt = float(cases[0].t[1] - cases[0].t[0])
-    return refine(model, cases, segment_samples=max(2, int(round(spec.segment_s / dt)) + 1),
-                  n_segments=spec.n_segments, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
+    try:
+        (seg_s, n_seg), = spec.horizons()
+        return refine(model, cases, segment_samples=max(2, int(round(seg_s / dt)) + 1),
+                      n_segments=n_seg, seed=seed, max_iter=spec.max_iter, ridge=spec.ridge)
+    except ConfigError as exc:
+        if "samples for one segment" in str(exc):
+            raise ConfigError(f"{exc}: lower refine.segment_s (now {seg_s:g} s) or set it to \"auto\"") from None
+        raise
 
 
 def _refine_job(job: tuple) -> tuple[dict, SindyModel | None]:
@@ -148,7 +247,7 @@ def _refine_state(job: tuple) -> tuple[int, dict, np.ndarray | None]:
     others = [k for k in range(len(model.states)) if k != j]
     cases = [Case(p.t, p.x[:, [j]], p.u, np.hstack([p.x[:, others], p.d]), p.name) for p in pieces]
     try:
-        res = _refine(E.decoupled(model, j), cases, spec, seed + j)
+        res = _refine(decoupled(model, j), cases, spec, seed + j)
     except TmscalError as exc:
         return j, {"status": "failed", "message": str(exc)}, None
     return j, res.to_dict(), res.model.coef[:, 0]
@@ -168,19 +267,38 @@ def refine_decoupled(model: SindyModel, pieces: list[Piece], spec, seed: int, ex
         if c is not None:
             coef[:, j] = c
     ok = [i for i in per_state.values() if i["status"] != "failed"]
+    failed = {n: i["message"] for n, i in per_state.items() if i["status"] == "failed"}
     info = {
-        "status": "refined" if ok else "failed", "mode": "decoupled", "states": per_state,
+        "status": ("refined" if not failed else "partly failed") if ok else "failed", "mode": "decoupled",
+        "states": per_state, "message": "; ".join(f"{n}: {m}" for n, m in failed.items()),
         "iterations": sum(i.get("iterations", 0) for i in ok), "wall_s": sum(i.get("wall_s", 0.0) for i in ok),
-        "n_segments": spec.n_segments, "segment_samples": ok[0]["segment_samples"] if ok else None,
+        "n_segments": spec.horizons()[0][1], "segment_samples": ok[0]["segment_samples"] if ok else None,
         "rmse_before": [per_state.get(n, {}).get("rmse_before", [None])[0] for n in model.state_names],
         "rmse_after": [per_state.get(n, {}).get("rmse_after", [None])[0] for n in model.state_names],
     }
     return info, (model._replace(coef=coef) if ok else None)
 
 
-def _option(group, threshold, stage, model, runs, validation, setup, scale, info=None, n_train=0) -> Option:
+def _refine_model(model, train, spec, seed, contraction, executor, progress, where):
+    """Refine ``model`` as the recipe says (coupled or decoupled), projected onto the contraction
+    constraints when the fit has them; ``(info, refined or None)``."""
+    pieces = _sample(train, REFINE_MAX_CASES, seed)
+    if spec.mode == "decoupled":
+        info, refined = refine_decoupled(model, pieces, spec, seed, executor, progress, f"refine per state{where}")
+    else:
+        cases = [Case(p.t, p.x, p.u, p.d, p.name) for p in pieces]
+        (info, refined), = executor.map(_refine_job, [(model, cases, spec, seed)], progress, f"refine{where}")
+    if refined is not None and contraction is not None:
+        coef, rows = contraction.project(refined.coef)
+        refined = refined._replace(coef=coef, active=coef != 0)
+        info["constraints"] = [r.to_dict() if r is not None else None for r in rows]
+    return info, refined
+
+
+# --- the sweep and the selection --------------------------------------------------------------
+def _option(group, threshold, stage, model, runs, validation, judge, scale, info=None, n_train=0) -> Option:
     """An option with its validation score (``runs``: its free runs of ``validation``, in order)."""
-    err = E.errors(validation, runs, setup.roles.states, setup.roles.outputs, setup.units)
+    err = E.errors(validation, runs, judge)
     return Option(group, threshold, stage, model, runs, err.n_diverged, E.score(err, scale), model.n_active, info, n_train)
 
 
@@ -200,18 +318,18 @@ def _per_state(models: list[SindyModel], rmse: np.ndarray, thresholds) -> SindyM
                          meta={**base.meta, "threshold": [float(thresholds[b]) for b in best], "lambda": "per state"})
 
 
-def _sweep_group(setup, group, train, validation, recipe, executor, progress, scale, base=None):
+def _sweep_group(setup, judge, group, train, validation, recipe, executor, progress, scale, tau, base=None):
     models, contraction, out_thr = fit_models(setup, train, validation, base)
     thresholds = recipe.optimizer.thresholds
     where = "" if group is None else f" [{group}]"
     probe = _sample(train, STABILITY_TRAIN_CASES, recipe.seed)
-    checked = executor.map(_validate, [(m, validation, probe) for m in models], progress, f"λ sweep{where}")
-    options = [_option(group, t, "sparse", m, runs, validation, setup, scale, n_train=k)
+    checked = executor.map(_validate, [(m, validation, probe, judge) for m in models], progress, f"λ sweep{where}")
+    options = [_option(group, t, "sparse", m, runs, validation, judge, scale, n_train=k)
                for t, m, (runs, _, k) in zip(thresholds, models, checked)]
     if len(models) > 1:
         mixed = _per_state(models, np.array([d for _, d, _ in checked]), thresholds)
-        options.append(_option(group, float("nan"), "per-state λ", mixed, E.free_run_batch((mixed, validation)),
-                               validation, setup, scale, n_train=_divergences(mixed, probe)))
+        options.append(_option(group, float("nan"), "per-state λ", mixed, E.free_run_batch((mixed, validation, judge)),
+                               validation, judge, scale, n_train=_divergences(mixed, probe, judge)))
     spec = recipe.refine
     best = min(options, key=lambda o: o.key)
     if not (spec.enabled and best.n_active and train):
@@ -219,74 +337,95 @@ def _sweep_group(setup, group, train, validation, recipe, executor, progress, sc
     if spec.mode == "coupled" and best.n_active > spec.max_terms:
         best.refine = {"status": "skipped", "message": f"{best.n_active} active terms > refine.max_terms = {spec.max_terms}"}
         return options, out_thr
-    if spec.mode == "decoupled":
-        info, refined = refine_decoupled(best.model, _sample(train, REFINE_MAX_CASES, recipe.seed), spec, recipe.seed,
-                                         executor, progress, f"refine per state{where}")
-    else:
-        cases = [Case(p.t, p.x, p.u, p.d, p.name) for p in _sample(train, REFINE_MAX_CASES, recipe.seed)]
-        (info, refined), = executor.map(_refine_job, [(best.model, cases, spec, recipe.seed)], progress, f"refine{where}")
-    best.refine = info
-    if refined is not None and contraction is not None:
-        coef, rows = contraction.project(refined.coef)
-        refined = refined._replace(coef=coef, active=coef != 0)
-        info["constraints"] = [r.to_dict() if r is not None else None for r in rows]
-    if refined is not None:
-        options.append(_option(group, best.threshold, "refined", refined, E.free_run_batch((refined, validation)),
-                               validation, setup, scale, info, n_train=_divergences(refined, probe)))
+    starts = []
+    if "sparse" in spec.starts:
+        starts.append(("refined", best))
+    if "relaxation" in spec.starts:
+        relax = _relaxation_model(setup, train, tau, best.model)
+        if relax is not None:
+            starts.append(("relaxation refined", replace(best, model=relax, threshold=float("nan"), refine=None)))
+    for stage, start in starts:
+        for seg_s, n_seg in spec.horizons():
+            one = spec.model_copy(update={"segment_s": seg_s, "n_segments": n_seg})
+            info, refined = _refine_model(start.model, train, one, recipe.seed, contraction, executor, progress, where)
+            info["segment_s"] = seg_s
+            if start.refine is None or start.refine.get("status") == "failed":
+                start.refine = info  # what the sweep table shows of the start's refinement
+            if refined is not None:
+                options.append(_option(group, start.threshold, stage, refined, E.free_run_batch((refined, validation, judge)),
+                                       validation, judge, scale, info, n_train=_divergences(refined, probe, judge)))
+            elif stage != "refined":
+                options.append(replace(start, stage=f"{stage} (failed)", score=float("inf"), n_diverged=len(validation),
+                                       refine=info))
     return options, out_thr
+
+
+def _relaxation_model(setup, train, tau, like: SindyModel) -> SindyModel | None:
+    """The relaxation start (:func:`~tmscal.identify.sparse_fit.relaxation_start`) as a model with
+    ``like``'s output equations, or None when the library lacks its terms."""
+    coef = relaxation_start(setup, train, tau)
+    if coef is None:
+        return None
+    return like._replace(coef=coef, active=coef != 0, meta={**like.meta, "threshold": "relaxation", "lambda": None})
 
 
 def pick(options: list[Option], prefer: str = "validation") -> Option:
     """The option of least :attr:`Option.key` (no divergence, then validation score, then size);
-    with ``prefer = "refined"`` the refined one instead, unless it diverges more often than that."""
+    with ``prefer = "refined"`` the best refined one instead, unless it diverges more often than that."""
     best = min(options, key=lambda o: o.key)
-    refined = [o for o in options if o.stage == "refined" and o.key[0] <= best.key[0]]
-    return refined[0] if prefer == "refined" and refined else best
+    refined = [o for o in options if o.stage in REFINED_STAGES and o.key[0] <= best.key[0]]
+    return min(refined, key=lambda o: o.key) if prefer == "refined" and refined else best
 
 
-def _select(kind, groups, options_by_group, validation_by_group, setup, scale, prefer="validation") -> Selection:
+REFINED_STAGES = ("refined", "relaxation refined")
+
+
+def _select(kind, groups, options_by_group, validation_by_group, judge, scale, prefer="validation") -> Selection:
     chosen = {g: pick(options_by_group[g], prefer) for g in groups}
     pieces = [p for g in groups for p in validation_by_group[g]]
     runs = [r for g in groups for r in chosen[g].runs]
-    err = E.errors(pieces, runs, setup.roles.states, setup.roles.outputs, setup.units)
+    err = E.errors(pieces, runs, judge)
     return Selection(kind, {g: o.model for g, o in chosen.items()}, chosen, err, E.score(err, scale))
 
 
-def select_model(recipe: SindyRecipe, setup: FitSetup, pieces: dict, executor: Executor, progress, scale):
+def _groups(recipe, kind, train, val):
+    if kind == "global":
+        return [None], {None: train}, {None: val}
+    attr = recipe.models.attribute
+    missing = [p.name for p in train + val if attr not in p.attrs]
+    if missing:
+        raise ConfigError(f"models.candidates has per_configuration, but case {missing[0]!r} has no attribute {attr!r}")
+    groups = sorted({p.attrs[attr] for p in train})
+    tr = {g: [p for p in train if p.attrs[attr] == g] for g in groups}
+    va = {g: [p for p in val if p.attrs[attr] == g] for g in groups}
+    lonely = [g for g in groups if not va[g]]
+    if lonely:
+        raise ConfigError(f"per_configuration: no validation case for {attr} = {lonely[0]!r}")
+    return groups, tr, va
+
+
+def select_model(recipe: SindyRecipe, setup: FitSetup, judge, pieces: dict, executor: Executor, progress, scale, tau):
     """Sweep, refine, validate and select over the recipe's candidate kinds."""
     sweep, candidates, out_thr, per_group = [], [], {}, {}
     train, val = pieces["train"], pieces["validation"]
     for kind in (k for k in recipe.models.candidates if k != "switched"):
-        if kind == "global":
-            groups = [None]
-            tr, va = {None: train}, {None: val}
-        else:
-            attr = recipe.models.attribute
-            missing = [p.name for p in train + val if attr not in p.attrs]
-            if missing:
-                raise ConfigError(f"models.candidates has per_configuration, but case {missing[0]!r} has no attribute {attr!r}")
-            groups = sorted({p.attrs[attr] for p in train})
-            tr = {g: [p for p in train if p.attrs[attr] == g] for g in groups}
-            va = {g: [p for p in val if p.attrs[attr] == g] for g in groups}
-            lonely = [g for g in groups if not va[g]]
-            if lonely:
-                raise ConfigError(f"per_configuration: no validation case for {attr} = {lonely[0]!r}")
+        groups, tr, va = _groups(recipe, kind, train, val)
         base = None
         if kind == "per_configuration" and recipe.models.borrow and "global" in per_group:
             base = candidates[0].models[None].coef
         opts = {}
         for g in groups:
-            opts[g], out_thr[g] = _sweep_group(setup, g, tr[g], va[g], recipe, executor, progress, scale, base)
+            opts[g], out_thr[g] = _sweep_group(setup, judge, g, tr[g], va[g], recipe, executor, progress, scale, tau, base)
             sweep += opts[g]
-        candidates.append(_select(kind, groups, opts, va, setup, scale, recipe.refine.prefer))
+        candidates.append(_select(kind, groups, opts, va, judge, scale, recipe.refine.prefer))
         per_group[kind] = (groups, opts, va)
     if "switched" in recipe.models.candidates:
-        candidates.append(_switched(per_group, val, setup, scale, recipe.refine.prefer))
+        candidates.append(_switched(per_group, val, judge, scale, recipe.refine.prefer))
     best = min(candidates, key=lambda c: c.key)
     return best, candidates, sweep, out_thr
 
 
-def _switched(per_group: dict, val: list[Piece], setup, scale, prefer) -> Selection:
+def _switched(per_group: dict, val: list[Piece], judge, scale, prefer) -> Selection:
     """Per configuration, the better on that configuration's validation pieces of its own model
     and the global models (a configuration with little data may be better served by the model
     fitted on all of them)."""
@@ -295,30 +434,94 @@ def _switched(per_group: dict, val: list[Piece], setup, scale, prefer) -> Select
     options = {}
     for g in groups:
         idx = [i for i, p in enumerate(val) if any(p is q for q in va[g])]
-        as_group = [_option(g, o.threshold, f"global {o.stage}", o.model, [o.runs[i] for i in idx], va[g], setup, scale,
+        as_group = [_option(g, o.threshold, f"global {o.stage}", o.model, [o.runs[i] for i in idx], va[g], judge, scale,
                             o.refine, o.n_diverged_train) for o in global_opts]
         options[g] = opts[g] + as_group
-    return _select("switched", groups, options, va, setup, scale, prefer)
+    return _select("switched", groups, options, va, judge, scale, prefer)
 
 
-def _evaluate(models, attribute, pieces, setup, executor, progress, label) -> E.SetErrors:
-    groups: dict = {}
-    for i, p in enumerate(pieces):
-        groups.setdefault(id(E.model_for(models, attribute, p)), []).append(i)
-    jobs, order = [], []
-    n_batches = max(1, 2 * executor.jobs)
-    for idx in groups.values():
-        m = E.model_for(models, attribute, pieces[idx[0]])
-        for chunk in np.array_split(np.array(idx), min(n_batches, len(idx))):
-            jobs.append((m, [pieces[i] for i in chunk], True))
-            order += list(chunk)
-    runs_nested = executor.map(E.free_run_batch, jobs, progress, label)
-    runs = [None] * len(pieces)
-    for i, r in zip(order, (r for batch in runs_nested for r in batch)):
-        runs[i] = r
-    return E.errors(pieces, runs, setup.roles.states, setup.roles.outputs, setup.units)
+# --- the refit on train + validation --------------------------------------------------------
+def _fit_structure(setup, option: Option, fit_pieces, out_thr, recipe, executor, progress, where, tau, base=None):
+    """The chosen option's structure (its λ, per state or one, and its stage) fitted on ``fit_pieces``."""
+    lam = option.lam
+    per_state = isinstance(lam, (list, tuple))
+    relax = option.stage.endswith("relaxation refined")
+    thresholds = sorted(set(lam)) if per_state else [recipe.optimizer.thresholds[0] if relax else float(lam)]
+    sub = replace(setup, optimizer=setup.optimizer.model_copy(update={"thresholds": thresholds}))
+    models, contraction, _ = fit_models(sub, fit_pieces, [], base, output_thresholds=out_thr)
+    if relax:
+        model = _relaxation_model(setup, fit_pieces, tau, models[0])
+    elif per_state:
+        coef = np.column_stack([models[thresholds.index(t)].coef[:, j] for j, t in enumerate(lam)])
+        model = models[0]._replace(coef=coef, active=coef != 0,
+                                   meta={**models[0].meta, "threshold": list(lam), "lambda": "per state"})
+    else:
+        model = models[0]
+    info = None
+    if option.stage.endswith("refined"):
+        spec = recipe.refine
+        if option.refine and "segment_s" in option.refine:  # the horizon the selected refinement used
+            seg = option.refine["segment_s"]
+            n_seg = dict(spec.horizons()).get(seg, spec.horizons()[0][1])
+            spec = spec.model_copy(update={"segment_s": seg, "n_segments": n_seg})
+        info, refined = _refine_model(model, fit_pieces, spec, recipe.seed, contraction, executor, progress,
+                                      f"{where} (refit)")
+        if refined is None:
+            return model, info
+        model = refined
+    return model, info
 
 
+def refit(fitted: Fitted, executor, progress) -> tuple[dict, dict, list]:
+    """The selected structure of each group fitted on its train + validation pieces.
+
+    A refitted model that diverges on more of those pieces than the selected one is not used
+    (the selected one is, with a warning). Returns the final models, what was done, warnings.
+    """
+    recipe, sel = fitted.recipe, fitted.selected
+    train, val = fitted.pieces["train"], fitted.pieces["validation"]
+    warnings = []
+    info = {"enabled": recipe.split.refit, "fitted_on": "train", "groups": {}}
+    if not recipe.split.refit:
+        return dict(sel.models), info, warnings
+    info["fitted_on"] = "train + validation"
+    judge = fitted.judge
+    refit_global = None
+    if any(o.stage.startswith("global ") for o in sel.options.values()) or (
+            sel.kind == "per_configuration" and recipe.models.borrow and "global" in recipe.models.candidates):
+        g_opt = fitted.candidates[0].options[None]
+        refit_global, _ = _fit_structure(fitted.setup, g_opt, train + val, fitted.out_thr.get(None), recipe, executor,
+                                         progress, " [global]", fitted.tau)
+    groups, tr, va = _groups(recipe, "global" if sel.kind == "global" else "per_configuration", train, val)
+    final = {}
+    for g in groups:
+        o = sel.options[g]
+        where = "" if g is None else f" [{g}]"
+        fit_pieces = tr[g] + va[g]
+        if o.stage.startswith("global ") and refit_global is not None:
+            model, rinfo = refit_global, None
+        else:
+            base = refit_global.coef if (g is not None and recipe.models.borrow and refit_global is not None) else None
+            model, rinfo = _fit_structure(fitted.setup, o, fit_pieces, fitted.out_thr.get(g), recipe, executor, progress,
+                                          where, fitted.tau, base)
+        if rinfo is not None and rinfo.get("status") in ("failed", "partly failed"):
+            warnings.append(IdentifyWarning("refine_failed", f"the refinement of the refit{where} failed: {rinfo.get('message')}"))
+        probe = _sample(fit_pieces, STABILITY_TRAIN_CASES, recipe.seed)
+        n_new, n_old = _divergences(model, probe, judge), _divergences(o.model, probe, judge)
+        kept = "refit"
+        if n_new > n_old:
+            kept = "selected"
+            model = o.model
+            warnings.append(IdentifyWarning("refit_rejected", f"the model refitted on train + validation{where} diverges on {n_new} "
+                                    f"of {len(probe)} of those pieces, the selected one on {n_old}: the selected model "
+                                    "(fitted on training only) is used", degrades=False))
+        final[g] = model
+        info["groups"]["global" if g is None else str(g)] = {"kept": kept, "pieces": len(fit_pieces), "n_active": model.n_active,
+                                                             "refine": rinfo}
+    return final, info, warnings
+
+
+# --- data preparation ---------------------------------------------------------------------------
 def _structure(recipe, roles, pieces):
     train = pieces["train"]
     relations = []
@@ -336,8 +539,7 @@ def _structure(recipe, roles, pieces):
     return relations, corr, reduction
 
 
-def _setup(recipe: SindyRecipe, ds, roles, train, relations) -> FitSetup:
-    units = canonical_units(ds, roles)
+def _setup(recipe: SindyRecipe, units, roles, train, relations, bounds) -> FitSetup:
     xud = [*roles.states, *roles.inputs, *roles.disturbances]
     library = build_library(recipe.library, [*xud, *roles.outputs], xud)
     output_library = build_library(recipe.output_library, xud, xud)
@@ -345,8 +547,167 @@ def _setup(recipe: SindyRecipe, ds, roles, train, relations) -> FitSetup:
         roles=roles, units=units, library=library, output_library=output_library,
         rescales=rescales_for(recipe.scaling, roles, units, train), optimizer=recipe.optimizer,
         normalize_columns=recipe.scaling.normalize_columns, normalize_targets=recipe.scaling.normalize_targets,
-        relations=relations if recipe.structure.use_relations else [], stability=recipe.stability,
+        relations=relations if recipe.structure.use_relations else [], stability=recipe.stability, bounds=bounds,
     )
+
+
+def resolve_auto(recipe: SindyRecipe, sc: SC.Scales, roles, units) -> tuple[SindyRecipe, dict]:
+    """The recipe with every ``"auto"`` setting read from the data's scales, and what was set.
+
+    Raises
+    ------
+    ConfigError
+        ``library.families`` asks for the physics families and the channels' units allow none.
+    """
+    done: dict = {}
+    updates: dict = {}
+    if recipe.filter.window == "auto":
+        w = SC.filter_window(sc)
+        updates["filter"] = recipe.filter.model_copy(update={"window": w, "kind": recipe.filter.kind if w > 1 else "none"})
+        done["filter.window"] = w
+    opts = dict(recipe.derivatives.options)
+    if opts.get("window_length") == "auto":
+        w = SC.savgol_window(sc)
+        if w is None or recipe.derivatives.method != "smoothed_fd":
+            opts.pop("window_length")
+            method = recipe.derivatives.method if w is not None else "central"
+            updates["derivatives"] = recipe.derivatives.model_copy(update={"options": opts, "method": method})
+            done["derivatives.method"] = method
+        else:
+            opts["window_length"] = w
+            opts["polyorder"] = min(int(opts.get("polyorder", 3)), w - 2)
+            updates["derivatives"] = recipe.derivatives.model_copy(update={"options": opts})
+            done["derivatives.options.window_length"] = w
+    ref = {}
+    if recipe.refine.segment_s == "auto":
+        ref["segment_s"] = [(L - 1) * sc.dt for L in SC.segment_samples(sc)]
+        done["refine.segment_s"] = ref["segment_s"]
+    if recipe.refine.n_segments == "auto":
+        n_theta = 4 * (len(roles.states) + len(roles.inputs) + len(roles.disturbances) + 1)
+        ref["n_segments"] = [SC.n_segments(sc, int(round(v / sc.dt)) + 1, len(roles.states), n_theta)
+                             for v in np.atleast_1d(ref.get("segment_s", recipe.refine.segment_s))]
+        done["refine.n_segments"] = ref["n_segments"]
+    if ref:
+        updates["refine"] = recipe.refine.model_copy(update=ref)
+    lag = {}
+    if recipe.input_lags.channels == "all":
+        lag["channels"] = list(roles.inputs)
+        done["input_lags.channels"] = lag["channels"]
+    if recipe.input_lags.grid_s == "auto":
+        lag["grid_s"] = SC.lag_grid(sc)
+        done["input_lags.grid_s"] = lag["grid_s"]
+    if lag:
+        updates["input_lags"] = recipe.input_lags.model_copy(update=lag)
+    fams = recipe.library.families
+    if any(f.get("kind") == "physics" for f in fams):
+        derived = physics_families(roles, units)
+        if not derived:
+            raise ConfigError("library.families: the channels' units allow no physics family (advection needs a flow and "
+                              "two temperatures, ram_air a speed, joule a current)")
+        fams = [g for f in fams for g in (derived if f.get("kind") == "physics" else [f])]
+        updates["library"] = recipe.library.model_copy(update={"families": fams})
+        done["library.families"] = [f"{f['kind']}" for f in derived]
+    return (recipe.model_copy(update=updates) if updates else recipe), done
+
+
+def _load(recipe: SindyRecipe, store_dir):
+    if not recipe.dataset:
+        raise ConfigError(f"recipe {recipe.name!r} names no dataset; give --dataset NAME")
+    ds = store.load(recipe.dataset, store_dir)
+    roles = resolve_roles(ds, recipe.channels)
+    raw = cut(ds, roles, recipe.split, recipe.seed)
+    return ds, roles, raw
+
+
+def fit_select(recipe: SindyRecipe, ds, roles, raw: dict, sc: SC.Scales, executor: Executor, progress) -> Fitted:
+    """Prepare the pieces of ``recipe`` (its ``"auto"`` settings read from ``sc``), fit and select on validation."""
+    t0 = time.perf_counter()
+    stage_s, warnings = {}, []
+    units = canonical_units(ds, roles)
+    recipe, auto = resolve_auto(recipe, sc, roles, units)
+    pieces = {s: copy_raw(v) for s, v in raw.items()}
+    with of(progress).task("filter and derivatives", total=3) as advance:
+        for s in ("train", "validation", "test"):
+            preprocess(pieces[s], roles, recipe.filter, recipe.derivatives)
+            advance(1)
+    stage_s["preprocess"] = time.perf_counter() - t0
+    relations, corr, reduction = _structure(recipe, roles, pieces)
+    bounds = E.divergence_bounds(pieces["train"] + pieces["validation"], roles, units)
+    judge = E.Judge(roles, units, bounds, recipe.evaluate.initial_state)
+    setup = _setup(recipe, units, roles, pieces["train"], relations, bounds)
+    lags, lag_history = {}, []
+    if recipe.input_lags.channels or recipe.input_lags.fixed:
+        t_lag = time.perf_counter()
+        try:
+            chosen, lag_history = choose_lags(setup, _sample(pieces["train"], LAG_MAX_CASES, recipe.seed),
+                                              _sample(pieces["validation"], LAG_MAX_CASES // 2, recipe.seed),
+                                              recipe.input_lags, progress)
+            lags.update(chosen)
+        except TmscalError as exc:
+            warnings.append(IdentifyWarning("input_lags_failed", f"the actuator lags could not be chosen ({exc}); the model reads "
+                                    "the inputs without them"))
+        stage_s["input_lags"] = time.perf_counter() - t_lag
+    if lags:
+        for s in ("train", "validation", "test"):
+            apply_lags(pieces[s], roles.inputs, lags)
+    train_x = np.vstack([p.x_raw for p in pieces["train"]])
+    spread = train_x.std(axis=0)
+    scale = {s: float(spread[j]) if spread[j] > 0 else 1.0 for j, s in enumerate(roles.states)}
+    t1 = time.perf_counter()
+    best, candidates, sweep, out_thr = select_model(recipe, setup, judge, pieces, executor, progress, scale, sc.tau_slow)
+    stage_s["select"] = time.perf_counter() - t1
+    for o in sweep:
+        if o.refine and o.refine.get("status") in ("failed", "partly failed"):
+            where = "" if o.group is None else f" [{o.group}]"
+            warnings.append(IdentifyWarning("refine_failed", f"the refinement{where} the recipe asks for failed: {o.refine['message']}"))
+        elif o.refine and o.refine.get("status") == "skipped":
+            warnings.append(IdentifyWarning("refine_skipped", f"refinement skipped: {o.refine['message']}", degrades=False))
+    attribute = None if best.kind == "global" else recipe.models.attribute
+    return Fitted(recipe, pieces, setup, judge, sweep, candidates, best, attribute, out_thr, scale, lags, lag_history,
+                  relations, corr, reduction, auto, stage_s, warnings, sc.tau_slow)
+
+
+def _variant(recipe: SindyRecipe, sets: dict, what: str) -> SindyRecipe:
+    """``recipe`` with dotted overrides (a ladder rung or a comparison), without its own ladder,
+    comparisons and evaluation datasets."""
+    data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance", "ladder"})
+    data["evaluate"] = {"initial_state": recipe.evaluate.initial_state}
+    for key, value in sets.items():
+        set_dotted(data, key, value, f"{what}: {key}")
+    try:
+        vr = SindyRecipe.model_validate({**data, "compare": [], "ladder": []})
+    except Exception as exc:
+        raise ConfigError(f"{what}: {exc}") from None
+    vr.name = recipe.name
+    return vr
+
+
+def _ladder(recipe, ds, roles, raw, sc, executor, progress) -> tuple[Fitted, list, list]:
+    """Each rung fitted and selected on validation; the winner (no divergence, least validation score)."""
+    rows, fitted, warnings = [], [], []
+    for rung in recipe.ladder:
+        what = f"[[ladder]] {rung.name!r}"
+        try:
+            f = fit_select(_variant(recipe, rung.set, what), ds, roles, raw, sc, executor, progress)
+        except ConfigError as exc:
+            rows.append({"name": rung.name, "set": rung.set, "status": "not applicable", "message": str(exc)})
+            continue
+        except TmscalError as exc:
+            rows.append({"name": rung.name, "set": rung.set, "status": "failed", "message": str(exc)})
+            warnings.append(IdentifyWarning("ladder_rung_failed", f"{what} failed: {exc}"))
+            continue
+        sel = f.selected
+        rows.append({"name": rung.name, "set": rung.set, "status": "fitted", "n_active_terms": sum(m.n_active for m in sel.models.values()),
+                     "n_diverged_validation": sel.validation.n_diverged, "validation_score": sel.score,
+                     "stage": ", ".join(sorted({o.stage for o in sel.options.values()})),
+                     "validation_sim_rmse": dict(sel.validation.rmse), "input_lags_s": f.input_lags})
+        fitted.append((len(rows) - 1, f))
+    if not fitted:
+        raise ConfigError("no [[ladder]] rung could be fitted: " + "; ".join(f"{r['name']}: {r['message']}" for r in rows))
+    i_best, best = min(fitted, key=lambda item: item[1].selected.key)
+    for i, r in enumerate(rows):
+        r["selected"] = i == i_best
+    return best, rows, warnings
 
 
 def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=None, *, compare: bool = True, store_dir=None) -> SindyResult:
@@ -368,64 +729,71 @@ def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=Non
     SindyResult
     """
     executor = executor or Executor()
-    stage_s = {}
     t0 = time.perf_counter()
-    if not recipe.dataset:
-        raise ConfigError(f"recipe {recipe.name!r} names no dataset; give --dataset NAME")
-    ds = store.load(recipe.dataset, store_dir)
-    roles = resolve_roles(ds, recipe.channels)
-    pieces = cut(ds, roles, recipe.split, recipe.seed)
-    with of(progress).task("filter and derivatives", total=3) as advance:
-        for s in ("train", "validation", "test"):
-            preprocess(pieces[s], roles, recipe.filter, recipe.derivatives)
-            advance(1)
-    stage_s["preprocess"] = time.perf_counter() - t0
-    relations, corr, reduction = _structure(recipe, roles, pieces)
-    setup = _setup(recipe, ds, roles, pieces["train"], relations)
-    lags, lag_history = {}, []
-    if recipe.input_lags.channels:
-        t_lag = time.perf_counter()
-        lags, lag_history = choose_lags(setup, _sample(pieces["train"], LAG_MAX_CASES, recipe.seed),
-                                        _sample(pieces["validation"], LAG_MAX_CASES // 2, recipe.seed), recipe.input_lags, progress)
-        for s in ("train", "validation", "test"):
-            apply_lags(pieces[s], roles.inputs, lags)
-        stage_s["input_lags"] = time.perf_counter() - t_lag
-    train_x = np.vstack([p.x_raw for p in pieces["train"]])
-    spread = train_x.std(axis=0)
-    scale = {s: float(spread[j]) if spread[j] > 0 else 1.0 for j, s in enumerate(roles.states)}
-
-    t1 = time.perf_counter()
-    best, candidates, sweep, out_thr = select_model(recipe, setup, pieces, executor, progress, scale)
-    stage_s["select"] = time.perf_counter() - t1
-    attribute = None if best.kind == "global" else recipe.models.attribute
-
+    ds, roles, raw = _load(recipe, store_dir)
+    sc = SC.data_scales(raw["train"])
+    if recipe.ladder:
+        fitted, ladder_rows, warnings = _ladder(recipe, ds, roles, raw, sc, executor, progress)
+    else:
+        fitted, ladder_rows, warnings = fit_select(recipe, ds, roles, raw, sc, executor, progress), [], []
+    warnings += fitted.warnings
+    stage_s = dict(fitted.stage_s)
     t2 = time.perf_counter()
-    sets = {}
-    for s in ("validation", "test", "train"):
-        sets[s] = _evaluate(best.models, attribute, pieces[s], setup, executor, progress, f"free run: {s}")
-    stage_s["evaluate"] = time.perf_counter() - t2
-    for m in best.models.values():
-        m.meta["input_lags_s"] = lags
-
-    result = SindyResult(recipe, ds, roles, setup.units, pieces, setup, sweep, candidates, best, attribute, sets,
-                         relations=relations, correlation=corr, reduction=reduction, output_thresholds=out_thr,
-                         state_scale=scale, input_lags=lags, lag_history=lag_history)
+    final, refit_info, w = refit(fitted, executor, progress)
+    warnings += w
+    stage_s["refit"] = time.perf_counter() - t2
+    for m in (*final.values(), *fitted.selected.models.values()):
+        m.meta["input_lags_s"] = fitted.input_lags
     t3 = time.perf_counter()
+    pieces, judge, attribute = fitted.pieces, fitted.judge, fitted.attribute
+    sets = {"validation": fitted.selected.validation}
+    for s in ("test", "train"):
+        sets[s] = E.evaluate_set(final, attribute, pieces[s], judge, executor, progress, f"free run: {s}")
+    stage_s["evaluate"] = time.perf_counter() - t3
+    result = SindyResult(fitted.recipe, ds, roles, fitted.setup.units, pieces, fitted.setup, fitted.sweep, fitted.candidates,
+                         fitted.selected, attribute, sets, final=final, judge=judge, relations=fitted.relations,
+                         correlation=fitted.correlation, reduction=fitted.reduction, output_thresholds=fitted.out_thr,
+                         state_scale=fitted.scale, input_lags=fitted.input_lags, lag_history=fitted.lag_history,
+                         scales=sc, auto=fitted.auto, ladder=ladder_rows, refit=refit_info, warnings=warnings)
+    result.warnings += _divergence_warnings(result)
+    result.baselines = baselines(pieces["train"] + pieces["validation"] if recipe.split.refit else pieces["train"],
+                                 pieces["test"], roles)
+    t4 = time.perf_counter()
     for name in recipe.evaluate.datasets:
         result.extrapolation[name] = evaluate_on(result, name, executor, progress, store_dir)
-    stage_s["extrapolation"] = time.perf_counter() - t3
+        n = result.extrapolation[name].n_diverged
+        if n:
+            result.warnings.append(IdentifyWarning("extrapolation_diverged", f"the model diverges on {n} of "
+                                           f"{len(result.extrapolation[name].names)} cases of [evaluate] dataset {name!r}",
+                                           degrades=False))
+    stage_s["extrapolation"] = time.perf_counter() - t4
     if compare:
-        t4 = time.perf_counter()
+        t5 = time.perf_counter()
         result.comparison = [compare_variant(recipe, v, executor, progress, store_dir) for v in recipe.compare]
+        for row in result.comparison:
+            if row.get("status") == "failed":
+                result.warnings.append(IdentifyWarning("comparison_failed", f"[[compare]] {row['name']!r} failed: {row['message']}"))
         _deltas(result)
-        stage_s["compare"] = time.perf_counter() - t4
+        stage_s["compare"] = time.perf_counter() - t5
     stage_s["total"] = time.perf_counter() - t0
     result.stage_s = stage_s
     return result
 
 
+def _divergence_warnings(res: SindyResult) -> list[IdentifyWarning]:
+    out = []
+    for s, label in (("validation", "validation"), ("test", "test")):
+        err = res.sets[s]
+        if err.n_diverged:
+            first = err.diverged[0]
+            every = " (every candidate diverged there: the least bad one was taken)" if s == "validation" else ""
+            out.append(IdentifyWarning("selected_model_diverged", f"the selected model diverges on {err.n_diverged} of "
+                               f"{len(err.names)} {label} pieces{every}; first: {first}: {err.messages.get(first, '')}"))
+    return out
+
+
 def evaluate_on(result: SindyResult, name: str, executor, progress, store_dir=None) -> E.SetErrors:
-    """Free-run the selected model on every case of dataset ``name`` (fitted elsewhere)."""
+    """Free-run the final model on every case of dataset ``name`` (fitted elsewhere)."""
     ds = store.load(name, store_dir)
     roles = result.roles
     missing = [c for c in roles.all if c not in ds.channel_names]
@@ -438,84 +806,68 @@ def evaluate_on(result: SindyResult, name: str, executor, progress, store_dir=No
     preprocess(pieces, roles, result.recipe.filter, result.recipe.derivatives)
     if result.input_lags:
         apply_lags(pieces, roles.inputs, result.input_lags)
-    return _evaluate(result.selected.models, result.attribute, pieces, result.setup, executor, progress, f"free run: {name}")
+    return E.evaluate_set(result.final, result.attribute, pieces, result.judge, executor, progress, f"free run: {name}")
 
 
 def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=None) -> dict:
-    """Fit a ``[[compare]]`` variant of ``recipe`` on the same split; its validation and test errors."""
-    data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance"})
-    for key, value in variant.set.items():
-        set_dotted(data, key, value, f"[[compare]] {variant.name}: {key}")
-    try:
-        vr = SindyRecipe.model_validate({**data, "compare": [], "evaluate": {"datasets": []}})
-    except Exception as exc:
-        raise ConfigError(f"[[compare]] {variant.name!r}: {exc}") from None
-    vr.name = f"{recipe.name}:{variant.name}"
-    res = identify(vr, executor, progress, compare=False, store_dir=store_dir)
+    """Fit a ``[[compare]]`` variant of ``recipe`` on the same split; its validation and test errors
+    (``status = "failed"`` and the message when it cannot be fitted)."""
     row = {"name": variant.name, "set": variant.set}
+    try:
+        vr = _variant(recipe, variant.set, f"[[compare]] {variant.name!r}")
+        vr.name = f"{recipe.name}:{variant.name}"
+        res = identify(vr, executor, progress, compare=False, store_dir=store_dir)
+    except TmscalError as exc:
+        row.update({"status": "failed", "message": str(exc)})
+        return row
+    row["status"] = "ok" if not any(w.degrades for w in res.warnings) else "degraded"
     row.update(headline(res))
     return row
 
 
+DELTA_KEYS = ("mean_test_sim_rmse_temperature", "max_test_sim_rmse_temperature", "mean_test_sim_smape_flow",
+              "mean_test_sim_nrmse", "max_test_sim_nrmse")
+
+
 def _deltas(result: SindyResult) -> None:
-    """Each comparison row's test errors minus this recipe's (positive: this recipe is better)."""
+    """Each comparison row's test errors minus this recipe's (positive: this recipe is better),
+    for the headline figures and every channel's test RMSE."""
     h = headline(result)
+
+    def delta(a, b):
+        return a - b if a is not None and b is not None and np.isfinite(a) and np.isfinite(b) else None
+
     for row in result.comparison:
-        for k in ("mean_test_sim_rmse_temperature", "max_test_sim_rmse_temperature", "mean_test_sim_smape_flow"):
-            a, b = row.get(k), h.get(k)
-            row[f"delta_{k}"] = a - b if a is not None and b is not None and np.isfinite(a) and np.isfinite(b) else None
+        if row.get("status") == "failed":
+            continue
+        for k in DELTA_KEYS:
+            row[f"delta_{k}"] = delta(row.get(k), h.get(k))
+        row["delta_test_sim_rmse"] = {c: delta(row["test_sim_rmse"].get(c), v) for c, v in h["test_sim_rmse"].items()}
 
 
-def _pooled(err: E.SetErrors, channels: list[str], what: str) -> tuple[float, float]:
-    vals = [getattr(err, what)[c] for c in channels]
-    vals = [v for v in vals if np.isfinite(v)]
-    return (float(np.mean(vals)), float(np.max(vals))) if vals else (float("nan"), float("nan"))
-
-
-def set_summary(err: E.SetErrors, units: dict) -> dict:
-    """Top-level figures of one set: temperatures' RMSE (mean, max), flows' SMAPE, divergences."""
-    temps = [c for c in err.channels if is_temperature(units[c])]
-    flows = [c for c in err.channels if is_flow(units[c])]
-    mean_t, max_t = _pooled(err, temps, "rmse")
-    mean_f, max_f = _pooled(err, flows, "smape")
-    worst = None
-    if np.isfinite(err.case_rmse).any() and temps:
-        cols = [err.channels.index(c) for c in temps]
-        sub = np.where(np.isfinite(err.case_rmse[:, cols]), err.case_rmse[:, cols], -np.inf)
-        i, j = np.unravel_index(int(np.argmax(sub)), sub.shape)
-        worst = {"case": err.names[i], "channel": temps[j], "rmse": float(sub[i, j])}
-    return {"mean_sim_rmse_temperature": mean_t, "max_sim_rmse_temperature": max_t,
-            "mean_sim_smape_flow": mean_f, "max_sim_smape_flow": max_f,
-            "n_diverged": err.n_diverged, "n_cases": len(err.names), "worst_case_temperature": worst}
-
-
-def _worst(summaries: list[dict]) -> dict:
-    """The worst of several datasets' figures: divergences summed, errors their maximum (so a
-    recipe's acceptance holds whatever ``[evaluate] datasets`` is set to)."""
-    def worst(key):
-        vals = [s[key] for s in summaries if s[key] is not None and np.isfinite(s[key])]
-        return max(vals) if vals else None
-
-    return {"n_diverged": sum(s["n_diverged"] for s in summaries), "n_cases": sum(s["n_cases"] for s in summaries),
-            **{k: worst(k) for k in ("mean_sim_rmse_temperature", "max_sim_rmse_temperature", "mean_sim_smape_flow")}}
-
-
+# --- summaries -------------------------------------------------------------------------------------
 def headline(res: SindyResult) -> dict:
     """The selection and the headline errors (also one row of the model comparison)."""
     test, val = set_summary(res.sets["test"], res.units), set_summary(res.sets["validation"], res.units)
     sel = res.selected
+    one = sel.kind == "global"
     return {
         "model_selected": sel.kind,
-        "lambda_selected": {str(g): o.lam for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].lam,
-        "stage_selected": {str(g): o.stage for g, o in sel.options.items()} if sel.kind != "global" else sel.options[None].stage,
-        "n_active_terms": int(sum(m.n_active for m in sel.models.values())),
+        "lambda_selected": sel.options[None].lam if one else {str(g): o.lam for g, o in sel.options.items()},
+        "stage_selected": sel.options[None].stage if one else {str(g): o.stage for g, o in sel.options.items()},
+        "structure_selected": next((r["name"] for r in res.ladder if r.get("selected")), None),
+        "n_active_terms": int(sum(m.n_active for m in res.final.values())),
         "validation_score": sel.score,
         "mean_test_sim_rmse_temperature": test["mean_sim_rmse_temperature"],
         "max_test_sim_rmse_temperature": test["max_sim_rmse_temperature"],
         "mean_test_sim_smape_flow": test["mean_sim_smape_flow"],
+        "mean_test_sim_nrmse": test["mean_sim_nrmse"],
+        "max_test_sim_nrmse": test["max_sim_nrmse"],
+        "test_sim_rmse": test["sim_rmse"],
         "n_diverged_test": test["n_diverged"],
         "n_diverged_validation": val["n_diverged"],
         "mean_validation_sim_rmse_temperature": val["mean_sim_rmse_temperature"],
+        "mean_validation_sim_nrmse": val["mean_sim_nrmse"],
     }
 
 
@@ -524,19 +876,28 @@ def metrics(res: SindyResult) -> dict:
     out = headline(res)
     out["states"] = {}
     for c in [*res.roles.states, *res.roles.outputs]:
-        entry = {}
+        entry = {"unit": res.units[c]}
         for s, err in res.sets.items():
             entry[f"{s}_sim_rmse"] = err.rmse[c]
+            entry[f"{s}_sim_nrmse"] = err.nrmse[c]
             entry[f"{s}_sim_smape"] = err.smape[c]
             if c in err.deriv_rmse:
                 entry[f"{s}_deriv_rmse"] = err.deriv_rmse[c]
+        b = res.judge.bounds.get(c)
+        entry["divergence_bounds"] = [b.lower, b.upper] if b is not None else None
         out["states"][c] = entry
     out["sets"] = {s: set_summary(err, res.units) for s, err in res.sets.items()}
     out["extrapolation"] = {n: set_summary(err, res.units) for n, err in res.extrapolation.items()}
     if res.extrapolation:
-        out["extrapolation_all"] = _worst(list(out["extrapolation"].values()))
+        out["extrapolation_all"] = worst_of(list(out["extrapolation"].values()))
+    out["baselines"] = res.baselines
     out["relations"] = [r.text() for r in res.relations]
     out["input_lags_s"] = res.input_lags
+    out["settings_from_data"] = res.auto
+    out["scales"] = res.scales.to_dict() if res.scales is not None else None
+    out["refit"] = {k: v for k, v in res.refit.items() if k != "groups"} | {
+        "kept": {g: i["kept"] for g, i in res.refit.get("groups", {}).items()}}
+    out["ladder"] = {r["name"]: {k: v for k, v in r.items() if k not in ("name", "set")} for r in res.ladder}
     out["comparison"] = {row["name"]: {k: v for k, v in row.items() if k not in ("name", "set")} for row in res.comparison}
     out["wall_s"] = res.stage_s
     return out
@@ -544,11 +905,13 @@ def metrics(res: SindyResult) -> dict:
 
 @runner("sindy")
 def run_sindy(recipe: SindyRecipe, ctx):
-    """The ``sindy`` runner: identify, save the selected models, build the report."""
+    """The ``sindy`` runner: identify, save the final models, hand on the warnings, build the report."""
     from tmscal.identify.sindy_report import document
 
     res = identify(recipe, ctx.executor, ctx.progress, store_dir=ctx.store)
+    for w in res.warnings:
+        ctx.warn(w.code, w.message, degrades=w.degrades)
     if ctx.artifacts is not None:
-        for g, m in res.selected.models.items():
+        for g, m in res.final.items():
             m.save(ctx.artifacts / ("model.json" if g is None else f"model-{g}.json"))
     return metrics(res), document(res), {"name": res.dataset.name, "sha256": res.dataset.content_sha256()}

@@ -16,8 +16,13 @@ Sections (all optional except what the dataset cannot supply)::
     [stability]       contraction constraints on the state equations (opt-in)
     [models]          "global", "per_configuration" or both (chosen on validation)
     [structure]       fixed linear relations among outputs, correlation, state reduction
+    [[ladder]]        structures (``--set``-style overrides) tried on validation; the best is refitted
     [[compare]]       variants of this recipe (``--set``-style overrides) fitted on the same split
-    [evaluate]        other datasets to free-run the selected model on
+    [evaluate]        other datasets to free-run the final model on, and where free runs start
+
+Settings that are times or sample counts (filter.window, derivatives.options.window_length,
+refine.segment_s and n_segments, input_lags.grid_s) may be ``"auto"``: read from the data's
+scales (:mod:`tmscal.identify.scales`).
 
 Thresholds: with ``normalize_columns`` (default) each library column is divided by its norm
 ``‖θ_j‖ = √N·rms(θ_j)``, and with ``normalize_targets`` (default) each target by its rms, so
@@ -36,14 +41,20 @@ from pydantic import Field, field_validator, model_validator
 from tmscal.recipes import Recipe, Section, register
 
 
+AUTO = Literal["auto"]
+"""A setting read from the data's scales (:mod:`tmscal.identify.scales`)."""
+
+
 class FilterSpec(Section):
     kind: Literal["none", "forward", "centred"] = "none"
-    window: int = Field(default=1, ge=1)
+    window: int | AUTO = Field(default=1, description="samples averaged, or \"auto\": about a tenth of the fastest time constant")
     channels: list[str] | None = Field(default=None, description="default: states and outputs")
 
     @model_validator(mode="after")
     def _odd_centred(self):
-        if self.kind == "centred" and self.window % 2 == 0:
+        if self.window != "auto" and self.window < 1:
+            raise ValueError(f"filter.window must be >= 1 or \"auto\", got {self.window}")
+        if self.kind == "centred" and self.window != "auto" and self.window % 2 == 0:
             raise ValueError(f"a centred moving average needs an odd window, got {self.window}")
         return self
 
@@ -103,23 +114,36 @@ class OptimizerSpec(Section):
 
 
 class InputLagsSpec(Section):
-    channels: list[str] = Field(
+    channels: list[str] | Literal["all"] = Field(
         default_factory=list,
-        description="inputs read through a first-order actuator lag tau*z' = u - z (exact for held commands)",
+        description="inputs read through a first-order actuator lag tau*z' = u - z (exact for held commands), "
+                    "each tau chosen from grid_s; \"all\": every input",
     )
-    grid_s: list[float] = Field(
+    grid_s: list[float] | AUTO = Field(
         default_factory=lambda: [0.25 * k for k in range(21)],
         description="time constants (s) tried per channel; each is chosen by the least-squares fit of the output "
-                    "equations (the state equations without outputs) on training data, scored on validation",
+                    "equations (the state equations without outputs) on training data, scored on validation; "
+                    "\"auto\": 0 and eight from the step to twice the slowest time constant",
     )
+    fixed: dict[str, float] = Field(default_factory=dict, description="inputs with a given time constant (s), not chosen")
     sweeps: int = Field(default=2, ge=1, description="coordinate-descent passes over the channels")
 
     @field_validator("grid_s")
     @classmethod
     def _grid(cls, v):
+        if v == "auto":
+            return v
         if not v or any(not (np.isfinite(t) and t >= 0) for t in v):
-            raise ValueError("input_lags.grid_s must be a non-empty list of time constants >= 0")
+            raise ValueError("input_lags.grid_s must be a non-empty list of time constants >= 0, or \"auto\"")
         return sorted(set(float(t) for t in v))
+
+    @field_validator("fixed")
+    @classmethod
+    def _fixed(cls, v):
+        bad = [k for k, t in v.items() if not (np.isfinite(t) and t >= 0)]
+        if bad:
+            raise ValueError(f"input_lags.fixed.{bad[0]} must be a time constant >= 0 (s), got {v[bad[0]]}")
+        return v
 
 
 class StabilitySpec(Section):
@@ -141,6 +165,8 @@ class SplitSpec(Section):
     by: Literal["case", "time"] = "case"
     fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
     stratify: list[str] = Field(default_factory=lambda: ["configuration", "climate"])
+    refit: bool = Field(default=True, description="after selection on validation, fit the chosen structure (λ, stage, "
+                                                    "lags) again on train + validation; test stays untouched")
 
     @field_validator("fractions")
     @classmethod
@@ -152,8 +178,12 @@ class SplitSpec(Section):
 
 class RefineSpec(Section):
     enabled: bool = True
-    segment_s: float = Field(default=120.0, gt=0)
-    n_segments: int = Field(default=150, ge=1)
+    segment_s: float | list[float] | AUTO = Field(
+        default=120.0, description="seconds per segment; a list: each tried, the best on validation kept; \"auto\": five "
+                                   "slowest time constants and the longest training piece")
+    n_segments: int | list[int] | AUTO = Field(
+        default=150, description="segments drawn (one per segment_s when it is a list), or \"auto\": enough to cover the "
+                                 "training data twice")
     max_iter: int = Field(default=30, ge=1)
     ridge: float = Field(default=1e-4, ge=0)
     mode: Literal["coupled", "decoupled"] = Field(
@@ -162,6 +192,29 @@ class RefineSpec(Section):
                     "state's equation on its own free run with the other states measured (one small problem per state)",
     )
     max_terms: int = Field(default=200, ge=1, description="coupled mode: refine the selected sparse model only up to this many active terms")
+    starts: list[Literal["sparse", "relaxation"]] = Field(
+        default_factory=lambda: ["sparse"],
+        description="where refinement starts: the best sparse fit, and/or 'relaxation' (each state relaxing with the "
+                    "data's slowest time constant towards its static least-squares fit on the inputs: stable whatever "
+                    "the derivative estimates); each refined model competes on validation")
+    @model_validator(mode="after")
+    def _positive(self):
+        seg = [] if self.segment_s == "auto" else np.atleast_1d(self.segment_s).tolist()
+        nseg = [] if self.n_segments == "auto" else np.atleast_1d(self.n_segments).tolist()
+        if self.segment_s != "auto" and (not seg or any(not v > 0 for v in seg)):
+            raise ValueError(f"refine.segment_s must be > 0 (or a list of such), or \"auto\", got {self.segment_s}")
+        if self.n_segments != "auto" and (not nseg or any(v < 1 for v in nseg)):
+            raise ValueError(f"refine.n_segments must be >= 1 (or a list of such), or \"auto\", got {self.n_segments}")
+        if len(nseg) > 1 and len(nseg) != len(seg):
+            raise ValueError(f"refine.n_segments gives {len(nseg)} values for {len(seg)} segment lengths")
+        return self
+
+    def horizons(self) -> list[tuple[float, int]]:
+        """``(segment_s, n_segments)`` of each refinement tried."""
+        seg = np.atleast_1d(self.segment_s).tolist()
+        nseg = np.atleast_1d(self.n_segments).tolist()
+        return [(float(a), int(nseg[min(i, len(nseg) - 1)])) for i, a in enumerate(seg)]
+
     prefer: Literal["validation", "refined"] = Field(
         default="validation",
         description="'validation': the refined model competes with the sparse ones on validation error; "
@@ -202,7 +255,14 @@ class CompareSpec(Section):
 
 
 class EvaluateSpec(Section):
-    datasets: list[str] = Field(default_factory=list)
+    datasets: list[str] = Field(default_factory=list, description="other datasets to free-run the final model on")
+    initial_state: Literal["filtered", "raw"] = Field(
+        default="filtered", description="where every free run starts: the piece's first filtered sample, or its first raw one")
+
+
+class LadderSpec(Section):
+    name: str
+    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
 
 
 @register("sindy", "identify")
@@ -221,3 +281,4 @@ class SindyRecipe(Recipe):
     structure: StructureSpec = Field(default_factory=StructureSpec)
     compare: list[CompareSpec] = Field(default_factory=list)
     evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
+    ladder: list[LadderSpec] = Field(default_factory=list, description="structures tried, the best on validation wins")

@@ -1,34 +1,42 @@
-"""The report of a SINDy run: tables like the thesis's B.1–B.12, its bar charts (Figs. 4.1–4.4),
-trajectories, equations, the λ selection, the structure findings and the refinement."""
+"""The report of a SINDy run: the headline, the ladder of structures, the settings read from the
+data, errors by set, test trajectories, divergence bounds, the λ selection, the contraction
+constraints, equations and refinement, the structure findings, evaluation datasets and
+comparisons."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from tmscal.document import BarFigure, Document, HeatmapFigure, LineFigure, Panel, Series, Table
-from tmscal.identify import evaluate as E
-from tmscal.identify.sindy import SindyResult, headline, set_summary
-from tmscal.identify.sparse_fit import is_flow
-
-TRAJECTORY_CHANNELS = 4
+from tmscal.identify import report_blocks as B
+from tmscal.identify.sindy import SindyResult, headline
+from tmscal.identify.summary import is_flow
 
 
 def document(res: SindyResult) -> Document:
     """The report document of ``res``."""
     r, h = res.recipe, headline(res)
     doc = Document(f"{r.name}: SINDy identification on {res.dataset.name}")
-    _summary(doc, res, h)
-    _sets(doc, res)
+    _headline(doc, res, h)
+    if res.ladder:
+        _ladder(doc, res)
+    B.trajectories(doc, res.final, res.attribute, res.pieces["test"], res.sets["test"], res.judge, res.units)
+    B.sets(doc, res.sets, res.units, notes=[
+        f"Split by {r.split.by} (seed {r.seed}): {len(res.pieces['train'])} train, {len(res.pieces['validation'])} "
+        f"validation, {len(res.pieces['test'])} test pieces. Validation: the model as selected (fitted on train); "
+        f"train and test: the final model ({res.refit.get('fitted_on', 'train')}). Free-run errors are against the "
+        "raw measurements."])
+    _bars(doc, res)
+    B.settings_from_data(doc, res.auto, res.scales)
+    B.bounds(doc, res.judge.bounds, res.units, res.judge.margin, res.judge.initial)
     _selection(doc, res)
-    if res.recipe.stability.contraction:
+    if r.stability.contraction:
         _stability(doc, res)
-    _trajectories(doc, res)
     _equations(doc, res)
     _structure(doc, res)
-    if res.extrapolation:
-        _extrapolation(doc, res)
-    if res.comparison:
-        _comparison(doc, res)
+    B.extrapolation(doc, res.extrapolation, res.units)
+    B.comparison(doc, h, res.comparison, [*res.roles.states, *res.roles.outputs], res.units)
+    doc.section("Wall time by stage").tables.append(Table("Wall time by stage [s]", ["stage", "s"], [[k, v] for k, v in res.stage_s.items()]))
     return doc
 
 
@@ -37,55 +45,56 @@ def _g(g) -> str:
 
 
 def _lam(lam) -> str:
-    """A threshold, or the per-state list, compactly."""
-    return "/".join(f"{v:g}" for v in lam) if isinstance(lam, (list, tuple)) else f"{lam:g}"
+    """A threshold, the per-state list, or a named start, compactly."""
+    if isinstance(lam, (list, tuple)):
+        return "/".join(f"{v:g}" for v in lam)
+    return lam if isinstance(lam, str) else f"{lam:g}"
 
 
-def _summary(doc, res, h):
+def _headline(doc, res, h):
     roles = res.roles
-    n = {s: len(p) for s, p in res.pieces.items()}
-    s = doc.section(
-        "Summary",
-        f"States {', '.join(roles.states)}; inputs {', '.join(roles.inputs) or 'none'}; disturbances "
-        f"{', '.join(roles.disturbances) or 'none'}; algebraic outputs {', '.join(roles.outputs) or 'none'}.",
-        f"Split by {res.recipe.split.by} (seed {res.recipe.seed}): {n['train']} train, {n['validation']} validation, "
-        f"{n['test']} test pieces; every choice below is made on validation, test is only reported. Free-run errors are "
-        f"against the raw measurements.",
-        f"Selected: {h['model_selected']} model, λ {h['lambda_selected']}, {h['stage_selected']}, "
-        f"{h['n_active_terms']} active terms.",
-    )
-    rows = []
-    for name, err in res.sets.items():
-        ss = set_summary(err, res.units)
-        rows.append([name, ss["n_cases"], ss["n_diverged"], ss["mean_sim_rmse_temperature"], ss["max_sim_rmse_temperature"],
-                     ss["mean_sim_smape_flow"]])
-    s.tables.append(Table("Free run by set", ["set", "pieces", "diverged", "mean T RMSE [K]", "max T RMSE [K]", "mean flow SMAPE [%]"], rows))
-    s.tables.append(Table("Library", ["equations", "terms", "names (first 40)"], [
-        ["states", len(res.setup.library), ", ".join(res.setup.library.names[:40])],
-        ["outputs", len(res.setup.output_library), ", ".join(res.setup.output_library.names[:40])],
-    ], note="Thresholds are relative to each target's rms (see the recipe docs); λ given to STLSQ is that times √N."))
-    s.tables.append(Table("Wall time by stage [s]", ["stage", "s"], [[k, v] for k, v in res.stage_s.items()]))
+    structure = f"the “{h['structure_selected']}” structure of the ladder" if h["structure_selected"] else "the recipe's library"
+    what = (f"Model: SINDy with control, {structure}: states {', '.join(roles.states)}"
+            f"{'; algebraic outputs ' + ', '.join(roles.outputs) if roles.outputs else ''}; inputs "
+            f"{', '.join(roles.inputs) or 'none'}; disturbances {', '.join(roles.disturbances) or 'none'}.")
+    stages = h["stage_selected"] if isinstance(h["stage_selected"], str) else ", ".join(f"{k}: {v}" for k, v in h["stage_selected"].items())
+    lam = _lam(h["lambda_selected"]) if not isinstance(h["lambda_selected"], dict) else ", ".join(
+        f"{k}: {_lam(v)}" for k, v in h["lambda_selected"].items())
+    refit = res.refit.get("fitted_on", "train")
+    size = (f"Size: {h['n_active_terms']} active terms ({h['model_selected']} model, {stages}, λ {lam}), chosen on "
+            f"validation and fitted on {refit}; the test pieces were never used to choose.")
+    notes = []
+    if res.input_lags:
+        notes.append("Actuator lags: " + ", ".join(f"{c} {t:g} s" for c, t in res.input_lags.items()) + ".")
+    notes.append("Pass or fail: the status and acceptance at the top of the page; every warning is listed there.")
+    B.headline(doc, what, size, res.sets["test"], res.units, res.baselines, notes)
 
 
-def _sets(doc, res):
-    s = doc.section("Errors per channel (Tables B.1–B.4)", "Free-run RMSE and SMAPE per channel and set; derivative RMSE of the fitted right-hand side.")
-    chans = [*res.roles.states, *res.roles.outputs]
+def _ladder(doc, res):
+    s = doc.section("Ladder of structures", "Each structure is this recipe with the overrides shown, swept over λ, refined on "
+                    "free-run error and selected on validation; the one of least validation score (no divergence first) "
+                    "is fitted again and tested.")
+    chans = res.roles.states
     rows = []
-    for c in chans:
-        row = [c, res.units[c]]
-        for st in ("train", "validation", "test"):
-            e = res.sets[st]
-            row += [e.rmse[c], e.smape[c]]
-        row.append(res.sets["test"].deriv_rmse.get(c))
-        rows.append(row)
-    s.tables.append(Table("Free-run errors", ["channel", "unit", "train RMSE", "train SMAPE %", "validation RMSE",
-                                              "validation SMAPE %", "test RMSE", "test SMAPE %", "test deriv RMSE"], rows))
-    temps = [c for c in res.roles.states]
-    s.figures.append(BarFigure("Test free-run RMSE per state (Fig. 4.1)", "RMSE", temps,
-                               {st: [res.sets[st].rmse[c] for c in temps] for st in ("train", "validation", "test")}))
+    for r in res.ladder:
+        vr = r.get("validation_sim_rmse", {})
+        rows.append([("▶ " if r.get("selected") else "") + r["name"], "; ".join(f"{k}={v}" for k, v in r["set"].items()),
+                     r["status"] if r["status"] == "fitted" else f"{r['status']}: {r.get('message', '')}",
+                     r.get("n_active_terms"), r.get("stage"), r.get("n_diverged_validation"), r.get("validation_score"),
+                     *[vr.get(c) for c in chans]])
+    s.tables.append(Table("Structures tried (validation)", ["structure", "overrides", "status", "terms", "stage",
+                                                            "diverged", "score", *[f"{c} RMSE [{res.units[c]}]" for c in chans]], rows,
+                          note="score: the mean over states of the pooled validation RMSE over the state's training spread."))
+
+
+def _bars(doc, res):
+    s = doc.section("Free-run error per channel and set")
+    states = list(res.roles.states)
+    s.figures.append(BarFigure("Free-run RMSE per state", "RMSE", states,
+                               {st: [res.sets[st].rmse[c] for c in states] for st in ("train", "validation", "test")}))
     flows = [c for c in res.roles.outputs if is_flow(res.units[c])]
     if flows:
-        s.figures.append(BarFigure("Test SMAPE per flow (Fig. 4.3)", "SMAPE [%]", flows,
+        s.figures.append(BarFigure("SMAPE per flow", "SMAPE [%]", flows,
                                    {st: [res.sets[st].smape[c] for c in flows] for st in ("train", "validation", "test")}))
 
 
@@ -94,18 +103,20 @@ def _selection(doc, res):
         "λ sweep and selection",
         "Each λ's sparse model, the per-state-λ model and the refinement of the best are free-run on every validation piece "
         "and on a sample of training pieces. A model that diverges on any of them is rejected; among the rest the least validation score (mean over states of "
-        "pooled RMSE over the state's training spread) wins, fewer terms on a tie.",
+        "pooled RMSE over the state's training spread) wins, fewer terms on a tie. When every model diverges, the one that "
+        "diverges least is taken and the run is degraded.",
     )
     rows = []
     for o in res.sweep:
         ref = o.refine or {}
+        refined = o.stage.endswith("refined")
         rows.append([_g(o.group), _lam(o.lam), o.stage, o.n_active, o.n_diverged, o.n_diverged_train, o.score,
-                     ref.get("status") if o.stage == "refined" else "", ref.get("cost_before") if o.stage == "refined" else None,
-                     ref.get("cost_after") if o.stage == "refined" else None])
+                     ref.get("status") if refined else "", ref.get("cost_before") if refined else None,
+                     ref.get("cost_after") if refined else None])
     s.tables.append(Table("Sweep (validation)", ["group", "threshold", "fit", "active terms", "diverged (validation)", "diverged (training sample)", "score",
                                                   "refine status", "segment cost before", "after"], rows))
     for o in res.sweep:
-        if o.refine and o.refine.get("status") in ("skipped", "failed"):
+        if o.refine and o.refine.get("status") in ("skipped", "failed", "partly failed"):
             s.text.append(f"Refinement of the selected sparse model [{_g(o.group)}] {o.refine['status']}: {o.refine.get('message', '')}")
     for c in res.candidates:
         s.text.append(f"Candidate {c.kind}: {c.validation.n_diverged} validation divergences, score {c.score:.4g}, "
@@ -115,7 +126,7 @@ def _selection(doc, res):
     for g in groups:
         opts = [o for o in res.sweep if o.group == g]
         ser = []
-        for stage in ("sparse", "per-state λ", "refined"):
+        for stage in sorted({o.stage for o in opts}):
             pts = [o for o in opts if o.stage == stage and np.isfinite(o.score)]
             if pts:
                 ser.append(Series(f"{stage} ({_g(g)})", np.array([o.n_active for o in pts], float),
@@ -127,7 +138,13 @@ def _selection(doc, res):
     thr = sorted({o.threshold for o in res.sweep if np.isfinite(o.threshold)})
     s.tables.append(Table("Active terms per state and λ (sparse fits)", ["group", "threshold", *res.roles.states], [
         [_g(o.group), o.threshold, *[int(o.model.active[:, j].sum()) for j in range(len(res.roles.states))]]
-        for o in res.sweep if o.stage == "sparse"], note=f"thresholds swept: {thr}"))
+        for o in res.sweep if o.stage == "sparse"], note=f"thresholds swept: {thr}; thresholds are relative to each target's "
+                                                         "rms (λ given to STLSQ is that times √N)"))
+    lib = res.setup
+    s.tables.append(Table("Library", ["equations", "terms", "names (first 40)"], [
+        ["states", len(lib.library), ", ".join(lib.library.names[:40])],
+        ["outputs", len(lib.output_library), ", ".join(lib.output_library.names[:40])],
+    ]))
 
 
 def _stability(doc, res):
@@ -142,7 +159,7 @@ def _stability(doc, res):
     )
     rows = []
     for o in res.sweep:
-        cons = (o.refine or {}).get("constraints") if o.stage == "refined" else o.model.meta.get("optimizer", {}).get("constraints")
+        cons = (o.refine or {}).get("constraints") if o.stage.endswith("refined") else o.model.meta.get("optimizer", {}).get("constraints")
         if o.stage == "per-state λ" or not cons:
             continue
         cells = [f"{c['max_violation_before'] + st.margin:.3g} → {c['max_violation'] + st.margin:.3g}" if c else "" for c in cons]
@@ -151,57 +168,39 @@ def _stability(doc, res):
     s.tables.append(Table("Largest ρᵢ [1/s] before → after the constraints", ["group", "threshold", "fit", *res.roles.states, "cuts", "status"], rows))
 
 
-def _trajectories(doc, res):
-    s = doc.section("Best and worst test trajectories", "Free run (dashed) against the raw measurement, for the test pieces with the lowest and highest mean state RMSE.")
-    err = res.sets["test"]
-    k = len(res.roles.states)
-    mean = err.case_rmse[:, :k].mean(axis=1) if len(err.names) else np.array([])  # NaN where diverged
-    ok = np.where(np.isfinite(mean))[0]
-    if not len(ok):
-        s.text.append("Every test piece diverged.")
-        return
-    picks = [("best", ok[np.argmin(mean[ok])]), ("worst", ok[np.argmax(mean[ok])])]
-    for label, i in picks:
-        p = res.pieces["test"][i]
-        run = E.free_run(E.model_for(res.selected.models, res.attribute, p), p)
-        chans = list(range(min(TRAJECTORY_CHANNELS, k)))
-        panels = [Panel(f"{res.roles.states[j]} [{res.units[res.roles.states[j]]}]",
-                        [Series("measured", p.t, p.x_raw[:, j]), Series("free run", p.t, run.x[:, j], "dashed")]) for j in chans]
-        for j, name in enumerate(res.roles.outputs[:2]):
-            panels.append(Panel(f"{name} [{res.units[name]}]", [Series("measured", p.t, p.y_raw[:, j]), Series("model", p.t, run.y[:, j], "dashed")]))
-        s.figures.append(LineFigure(f"{label}: {p.name} (mean state RMSE {mean[i]:.3g})", "t [s]", panels))
-
-
 def _equations(doc, res):
-    s = doc.section("Equations of the selected model")
-    for g, m in res.selected.models.items():
-        s.text.append(f"Model {_g(g)} ({m.n_active} active state terms):")
+    s = doc.section("Equations of the final model")
+    for g, m in res.final.items():
+        kept = res.refit.get("groups", {}).get(_g(g), {}).get("kept", "selected")
+        s.text.append(f"Model {_g(g)} ({m.n_active} active terms; {'fitted on ' + res.refit['fitted_on'] if kept == 'refit' else 'as selected, fitted on train'}):")
         s.code.append("\n".join(m.equations()))
     for o in res.sweep:
-        if o.stage == "refined" and o.refine:
+        if o.stage.endswith("refined") and o.refine and o.refine.get("rmse_before"):
             ref = o.refine
-            s.tables.append(Table(f"Refinement of the λ {_lam(o.lam)} model [{_g(o.group)}]", ["state", "segment RMSE before", "after"],
+            s.tables.append(Table(f"Refinement of the {_lam(o.lam)} model [{_g(o.group)}] ({o.stage})", ["state", "segment RMSE before", "after"],
                                   [[n, b, a] for n, b, a in zip(res.roles.states, ref["rmse_before"], ref["rmse_after"])],
                                   note=f"status {ref['status']}, {ref['iterations']} iterations, {ref['n_segments']} segments of "
                                        f"{ref['segment_samples']} samples, {ref['wall_s']:.1f} s"))
 
 
 def _structure(doc, res):
-    s = doc.section("Structure findings", "Fixed linear relations among the outputs (thesis eq. 3.1), used to reconstruct dependent outputs "
-                    "exactly instead of identifying them; correlations (Fig. 3.3); state reduction (§3.1.4).")
+    s = doc.section("Structure findings", "Fixed linear relations among the outputs, used to reconstruct dependent outputs "
+                    "exactly instead of identifying them; correlations of states and outputs; a state reduction.")
     if res.relations:
         s.tables.append(Table("Linear relations", ["relation", "R²", "RMSE", "max |error|"],
                               [[r.text(), r.r2, r.rmse, r.max_abs_error] for r in res.relations]))
     else:
         s.text.append("No fixed relation among the outputs.")
     if res.input_lags:
-        before, best = res.lag_history[0]["score"], min(h["score"] for h in res.lag_history)
-        s.tables.append(Table("Actuator lags of the inputs", ["input", "τ [s]"], [[c, t] for c, t in res.input_lags.items()],
-                              note=f"chosen from {res.recipe.input_lags.grid_s} s by coordinate descent on the validation error "
-                                   f"of the least-squares fit of the output equations (the state equations without outputs): {before:.4g} "
-                                   f"without lags, {best:.4g} with them. The equations read the lagged commands (the actuator "
-                                   "positions); the model of the commands, SindyModel.to_model(commands=True), carries each "
-                                   "actuator as a state."))
+        scores = [h["score"] for h in res.lag_history]
+        chosen = "" if not scores else (f" chosen from {res.recipe.input_lags.grid_s} s by coordinate descent on the validation "
+                                        f"error of the least-squares fit of the output equations (the state equations' free runs "
+                                        f"without outputs): {scores[0]:.4g} without lags, {min(scores):.4g} with them.")
+        fixed = res.recipe.input_lags.fixed
+        s.tables.append(Table("Actuator lags of the inputs", ["input", "τ [s]", "how"],
+                              [[c, t, "fixed" if c in fixed else "chosen"] for c, t in res.input_lags.items()],
+                              note=f"Lags{chosen} The equations read the lagged commands (the actuator positions); the model "
+                                   "of the commands, SindyModel.to_model(commands=True), carries each actuator as a state."))
     if res.correlation is not None:
         C, names = res.correlation
         s.figures.append(HeatmapFigure("Correlation of states and outputs (training)", names, names, np.asarray(C), -1.0, 1.0))
@@ -211,23 +210,3 @@ def _structure(doc, res):
                               [[n, ", ".join(v["from"]), v["r2"], v["rmse"]] for n, v in red.reconstruction.items()],
                               note=f"kept: {', '.join(red.kept)}; threshold |r| ≥ {res.recipe.structure.reduce_threshold}. "
                                    "Reported, not applied: the identified model keeps every state."))
-
-
-def _extrapolation(doc, res):
-    s = doc.section("Outside the fitted conditions", "The selected model free-run on every case of datasets it was not fitted on.")
-    rows = []
-    for name, err in res.extrapolation.items():
-        ss = set_summary(err, res.units)
-        rows.append([name, ss["n_cases"], ss["n_diverged"], ss["mean_sim_rmse_temperature"], ss["max_sim_rmse_temperature"], ss["mean_sim_smape_flow"]])
-    s.tables.append(Table("Extrapolation", ["dataset", "cases", "diverged", "mean T RMSE [K]", "max T RMSE [K]", "mean flow SMAPE [%]"], rows))
-
-
-def _comparison(doc, res):
-    s = doc.section("Model comparison (§4.2, Tables B.5–B.12)", "Each variant is this recipe with the overrides shown, fitted and selected on the same split.")
-    h = headline(res)
-    keys = ["model_selected", "n_active_terms", "n_diverged_validation", "mean_validation_sim_rmse_temperature",
-            "n_diverged_test", "mean_test_sim_rmse_temperature", "max_test_sim_rmse_temperature", "mean_test_sim_smape_flow"]
-    rows = [["this recipe", ""] + [h[k] for k in keys]]
-    rows += [[row["name"], "; ".join(f"{k}={v}" for k, v in row["set"].items())] + [row[k] for k in keys] for row in res.comparison]
-    s.tables.append(Table("Variants", ["variant", "overrides", "model", "terms", "val diverged", "val mean T RMSE",
-                                       "test diverged", "test mean T RMSE", "test max T RMSE", "test flow SMAPE %"], rows))

@@ -8,17 +8,17 @@ run), not as measured.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from tmscal.data import units as UN
 from tmscal.errors import ConfigError
 from tmscal.identify import terms as T
 from tmscal.identify.gram import Gram, SparseFit, accumulate_gram, lasso_gram, stlsq_sweep
 from tmscal.identify.pieces import Piece, Roles
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.stability import constrain_row
+from tmscal.identify.summary import is_flow, is_temperature, quantity
 from tmscal.models.protocol import Signal
 from tmscal.signals.scaling import ChannelRescale
 
@@ -37,6 +37,7 @@ class FitSetup:
     normalize_targets: bool
     relations: list  # LinearRelation among outputs: dependent outputs are reconstructed
     stability: object = None  # StabilitySpec: contraction constraints on the state equations
+    bounds: dict = field(default_factory=dict)  # channel -> evaluate.Bound: the models' states' and outputs' bounds
 
 
 def build_library(spec, variables: list[str], default_vars: list[str]) -> T.Library:
@@ -178,8 +179,10 @@ def state_regression(setup: FitSetup, out_coef: np.ndarray):
     return theta_of, target_of
 
 
-def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """Output equations: per output, the λ of the sweep with the least validation RMSE.
+def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece], thresholds_given: list | None = None
+                ) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Output equations: per output, the λ of the sweep with the least validation RMSE, or the
+    λ of ``thresholds_given`` (one per output, as :func:`fit_outputs` chose them before).
 
     Returns
     -------
@@ -199,15 +202,22 @@ def fit_outputs(setup: FitSetup, train: list[Piece], validation: list[Piece]) ->
     resc = {r.channel: r for r in setup.rescales}
     theta_of, target_of = output_regression(setup, [roles.outputs[k] for k in fit_idx])
 
-    thresholds = setup.optimizer.thresholds
-    fits = _sweep(_gram(train, theta_of, target_of), thresholds, setup)
-    val_theta = [theta_of(p) for p in validation]
-    val_target = [target_of(p) for p in validation]
-    for j, k in enumerate(fit_idx):
-        errs = [sum(float(np.sum((th @ f.coef[j] - tg[:, j]) ** 2)) for th, tg in zip(val_theta, val_target)) for f in fits]
-        best = int(np.argmin(errs))
-        coef[:, k] = fits[best].coef[j]
-        chosen[k] = float(thresholds[best])
+    if thresholds_given is not None:
+        thresholds = sorted({float(thresholds_given[k]) for k in fit_idx})
+        fits = _sweep(_gram(train, theta_of, target_of), thresholds, setup) if fit_idx else []
+        for j, k in enumerate(fit_idx):
+            coef[:, k] = fits[thresholds.index(float(thresholds_given[k]))].coef[j]
+            chosen[k] = float(thresholds_given[k])
+    else:
+        thresholds = setup.optimizer.thresholds
+        fits = _sweep(_gram(train, theta_of, target_of), thresholds, setup)
+        val_theta = [theta_of(p) for p in validation]
+        val_target = [target_of(p) for p in validation]
+        for j, k in enumerate(fit_idx):
+            errs = [sum(float(np.sum((th @ f.coef[j] - tg[:, j]) ** 2)) for th, tg in zip(val_theta, val_target)) for f in fits]
+            best = int(np.argmin(errs))
+            coef[:, k] = fits[best].coef[j]
+            chosen[k] = float(thresholds[best])
     # a dependent output's equation is its relation applied to the independent outputs' equations
     for k, name in enumerate(roles.outputs):
         rel = dependent.get(name)
@@ -304,9 +314,18 @@ class Contraction:
         return out, rows
 
 
+def model_of(setup: FitSetup, coef, out_coef, meta=None) -> SindyModel:
+    """The model of coefficients ``coef`` (n_terms, n_x) and ``out_coef`` (n_terms_y, n_y) over
+    the setup's libraries and channels (with their divergence bounds)."""
+    return _model(setup, coef, out_coef, meta or {})
+
+
 def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
-    roles, units = setup.roles, setup.units
-    sig = lambda names: [Signal(n, units[n]) for n in names]
+    roles, units, bounds = setup.roles, setup.units, setup.bounds
+
+    def sig(names):
+        return [Signal(n, units[n], *((bounds[n].lower, bounds[n].upper) if n in bounds else ())) for n in names]
+
     return SindyModel(
         terms=setup.library, coef=coef, states=sig(roles.states), inputs=sig(roles.inputs),
         disturbances=sig(roles.disturbances), outputs=sig(roles.outputs), output_terms=setup.output_library,
@@ -314,10 +333,11 @@ def _model(setup: FitSetup, coef, out_coef, meta) -> SindyModel:
     )
 
 
-def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece], base: np.ndarray | None = None
-               ) -> tuple[list[SindyModel], "Contraction | None", list[float]]:
-    """One model per threshold of the sweep, with the outputs fitted once; the state equations as
-    sparse corrections of ``base`` (shape (n_terms, n_x)) when given.
+def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece], base: np.ndarray | None = None,
+               output_thresholds: list | None = None) -> tuple[list[SindyModel], "Contraction | None", list[float]]:
+    """One model per threshold of the sweep, with the outputs fitted once (their λ chosen on
+    ``validation``, or given as ``output_thresholds``); the state equations as sparse corrections
+    of ``base`` (shape (n_terms, n_x)) when given.
 
     Returns
     -------
@@ -327,7 +347,7 @@ def fit_models(setup: FitSetup, train: list[Piece], validation: list[Piece], bas
         The constraints the state equations were fitted under (see :func:`fit_states`).
     output_thresholds : list of float
     """
-    out_coef, _, chosen = fit_outputs(setup, train, validation)
+    out_coef, _, chosen = fit_outputs(setup, train, validation, output_thresholds)
     fits, contraction = fit_states(setup, train, out_coef, base)
     models = [
         _model(setup, f.coef.T, out_coef, {"threshold": t, "lambda": f.threshold, "optimizer": f.to_dict()})
@@ -341,14 +361,52 @@ def canonical_units(ds, roles: Roles) -> dict:
     return {n: ds.channel(n).unit for n in roles.all}
 
 
-def quantity(unit: str) -> str:
-    """The quantity of an allow-list unit (``"temperature"``, ``"volume_flow"``, ...), "" if unknown."""
-    return UN.UNITS[unit].quantity if unit in UN.UNITS else ""
+def physics_families(roles: Roles, units: dict) -> list[dict]:
+    """The physics term families the channels' units allow (``library.families = [{kind =
+    "physics"}]``): heat carried by each flow between each state temperature and every other
+    temperature (advection), heat rejected by air a speed drives (ram air, against the first
+    temperature disturbance as the ambient), Joule heat of each current."""
+    temps = [c for c in roles.all if is_temperature(units[c])]
+    states_t = [c for c in roles.states if is_temperature(units[c])]
+    flows = [c for c in [*roles.inputs, *roles.disturbances, *roles.outputs] if is_flow(units[c])]
+    speeds = [c for c in [*roles.inputs, *roles.disturbances] if quantity(units[c]) == "speed"]
+    currents = [c for c in [*roles.inputs, *roles.disturbances] if quantity(units[c]) == "current"]
+    ambient = next((c for c in roles.disturbances if is_temperature(units[c])), None)
+    out = []
+    pairs = [[a, b] for a in states_t for b in temps if b != a and not (b in states_t and b < a)]
+    if flows and pairs:
+        out.append({"kind": "advection", "flows": flows, "pairs": pairs})
+    others = [c for c in states_t if c != ambient]
+    if speeds and ambient and others:
+        out += [{"kind": "ram_air", "temps": others, "ambient": ambient, "speed": v} for v in speeds]
+    if currents:
+        out.append({"kind": "joule", "currents": currents})
+    return out
 
 
-def is_temperature(unit: str) -> bool:
-    return quantity(unit) == "temperature"
+def relaxation_start(setup: FitSetup, train: list[Piece], tau: float) -> np.ndarray | None:
+    """A stable first guess for output-error refinement: each state relaxing with time constant
+    ``tau`` towards its static least-squares fit on the inputs and disturbances,
+    ``ẋ_j = (K_j·w + c_j − x_j)/τ`` (in the rescaled channels the terms read).
 
-
-def is_flow(unit: str) -> bool:
-    return quantity(unit) in ("volume_flow", "mass_flow")
+    Returns
+    -------
+    ndarray, shape (n_terms, n_x), or None
+        None when the state library lacks a linear term of a state or of an input or
+        disturbance, or the constant.
+    """
+    roles, names = setup.roles, setup.library.names
+    w_names = [*roles.inputs, *roles.disturbances]
+    needed = [*roles.states, *w_names, "1"]
+    if any(n not in names for n in needed):
+        return None
+    cols = [_scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales) for p in train]
+    W = np.vstack([np.column_stack([c[n] for n in w_names] + [np.ones(len(c[roles.states[0]]))]) for c in cols])
+    coef = np.zeros((len(names), len(roles.states)))
+    for j, x in enumerate(roles.states):
+        target = np.concatenate([c[x] for c in cols])
+        k = np.linalg.lstsq(W, target, rcond=None)[0]
+        coef[names.index(x), j] = -1.0 / tau
+        for i, n in enumerate([*w_names, "1"]):
+            coef[names.index(n), j] = k[i] / tau
+    return coef

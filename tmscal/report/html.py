@@ -104,9 +104,9 @@ def render_document(summary: dict, document: Document | None = None, files: list
         "metrics": [_metric(k, v) for k, v in flatten(summary.get("metrics") or {})],
         "acceptance": acceptance,
         "contents": [
-            ("metrics", "Metrics"),
             *([("acceptance", "Acceptance")] if acceptance else []),
             *((s["anchor"], s["title"]) for s in sections),
+            ("metrics", "All metrics"),
             ("provenance", "Provenance"),
         ],
         "sections": sections,
