@@ -100,8 +100,10 @@ def test_daisy_summary_has_the_metrics_the_issue_names(daisy_run):
     assert set(np.atleast_1d(m["lambda_selected"])) <= set(load_recipe(DAISY, "identify").optimizer.thresholds)
     assert m["n_active_terms"] >= 1
     rmse = m["states"]["y"]["test_sim_rmse"]
-    # measured 5.09 K (the linear output-error model: 8.43 K)
-    assert math.isfinite(rmse) and 0 < rmse < 7
+    # measured 3.00 K with the lamp's power u² (the linear output-error model: 8.44 K)
+    assert math.isfinite(rmse) and 0 < rmse < 4
+    assert m["refit"] == {"enabled": True, "fitted_on": "train + validation", "kept": {"global": "refit"}}
+    assert m["states"]["y"]["divergence_bounds"][0] > -273.15 and m["states"]["y"]["test_sim_smape"] is not None
     assert m["n_diverged_test"] == 0
     oe = m["comparison"]["linear-oe"]
     assert oe["n_diverged_test"] == 0
@@ -112,7 +114,7 @@ def test_daisy_summary_has_the_metrics_the_issue_names(daisy_run):
 def test_daisy_model_artifact_reloads_to_the_pipeline_model(daisy_run, empty_store):
     loaded = SindyModel.load(daisy_run / "artifacts" / "model.json")
     res = identify(load_recipe(DAISY, "identify"), compare=False, store_dir=empty_store)
-    model = res.selected.models[None]
+    model = res.final[None]
     assert loaded.state_names == ["y"] and loaded.input_names == ["u"]
     np.testing.assert_array_equal(loaded.coef, model.coef)
     for p in res.pieces["test"]:

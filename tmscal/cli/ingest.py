@@ -33,11 +33,13 @@ def ingest(
 ) -> None:
     """Read, map, convert, validate, split and align log files into a dataset."""
     t0 = time.perf_counter()
-    args = [*map(str, sources), "--dataset", dataset]
+    # absolute paths: the recorded command reproduces the dataset from any directory (the files' sha256 are
+    # recorded beside it)
+    args = [*(str(Path(s).resolve()) for s in sources), "--dataset", dataset]
     for flag, value in (("--channels", channels), ("--case-column", case_column), ("--resample", resample),
                         ("--sep", sep), ("--decimal", decimal), ("--store", store_dir)):
         if value is not None:
-            args += [flag, str(value)]
+            args += [flag, str(Path(value).resolve()) if flag in ("--channels", "--store") else str(value)]
     if max_gap != DEFAULT_MAX_GAP:
         args += ["--max-gap", str(max_gap)]
     if force:

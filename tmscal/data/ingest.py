@@ -535,7 +535,7 @@ def _block(raw: RawSource, cmap: cm.ChannelMap, case_column, step, max_gap, *, m
         labels = [f"{raw.path.stem}:{label}" for label in labels]
     source = {
         "file": raw.path.name,
-        "path": str(raw.path),
+        "path": str(raw.path.resolve()),
         "sha256": file_sha256(raw.path),
         "bytes": raw.path.stat().st_size,
         "format": raw.format,
@@ -608,7 +608,7 @@ def _assemble(name, blocks: list[_Block], cmap: cm.ChannelMap, step, max_gap, ca
         "command_line": command_line,
         "sources": [dict(b.source, cases=list(range(off, off + len(b.labels)))) for b, off in zip(blocks, offsets)],
         "channel_map": None if cmap.path is None else {
-            "file": Path(cmap.path).name, "path": cmap.path, "sha256": file_sha256(Path(cmap.path)),
+            "file": Path(cmap.path).name, "path": str(Path(cmap.path).resolve()), "sha256": file_sha256(Path(cmap.path)),
         },
         "case_column": case_column,
         "max_gap": max_gap,

@@ -37,7 +37,8 @@ from tmscal.identify.refine import refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.identify.sparse_fit import (
-    FitSetup, build_library, canonical_units, fit_models, physics_families, relaxation_start, rescales_for,
+    FitSetup, build_library, canonical_units, fit_models, physics_families, physics_replaces, relaxation_start,
+    rescales_for,
 )
 from tmscal.identify.summary import baselines, set_summary, worst_of
 from tmscal.models.simulate import simulate
@@ -603,9 +604,14 @@ def resolve_auto(recipe: SindyRecipe, sc: SC.Scales, roles, units) -> tuple[Sind
         derived = physics_families(roles, units)
         if not derived:
             raise ConfigError("library.families: the channels' units allow no physics family (advection needs a flow and "
-                              "two temperatures, ram_air a speed, joule a current)")
+                              "two temperatures, ram_air a speed, joule a current, a heater's power a voltage)")
         fams = [g for f in fams for g in (derived if f.get("kind") == "physics" else [f])]
-        updates["library"] = recipe.library.model_copy(update={"families": fams})
+        lib = {"families": fams}
+        replaced = physics_replaces(roles, units)
+        if replaced and recipe.library.vars is None:
+            lib["vars"] = [c for c in [*roles.states, *roles.inputs, *roles.disturbances] if c not in replaced]
+            done["library.vars"] = lib["vars"]
+        updates["library"] = recipe.library.model_copy(update=lib)
         done["library.families"] = [f"{f['kind']}" for f in derived]
     return (recipe.model_copy(update=updates) if updates else recipe), done
 
@@ -643,6 +649,8 @@ def fit_select(recipe: SindyRecipe, ds, roles, raw: dict, sc: SC.Scales, executo
                                               _sample(pieces["validation"], LAG_MAX_CASES // 2, recipe.seed),
                                               recipe.input_lags, progress)
             lags.update(chosen)
+        except ConfigError:
+            raise
         except TmscalError as exc:
             warnings.append(IdentifyWarning("input_lags_failed", f"the actuator lags could not be chosen ({exc}); the model reads "
                                     "the inputs without them"))

@@ -33,10 +33,11 @@ convention, which scales with √N) and is reported beside ``c``.
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from tmscal.recipes import Recipe, Section, register
 
@@ -282,3 +283,23 @@ class SindyRecipe(Recipe):
     compare: list[CompareSpec] = Field(default_factory=list)
     evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
     ladder: list[LadderSpec] = Field(default_factory=list, description="structures tried, the best on validation wins")
+
+    @model_validator(mode="after")
+    def _variants_valid(self):
+        """Every ``[[ladder]]`` and ``[[compare]]`` variant is a valid recipe (a typo fails here, not mid-run)."""
+        if not (self.ladder or self.compare):
+            return self
+        from tmscal.recipes import set_dotted
+
+        base = self.model_dump(mode="json", exclude={"compare", "ladder"})
+        for what, items in (("ladder", self.ladder), ("compare", self.compare)):
+            for v in items:
+                data = {**copy.deepcopy(base), "compare": [], "ladder": []}
+                for key, value in v.set.items():
+                    set_dotted(data, key, value, f"[[{what}]] {v.name!r}: {key}")
+                try:
+                    type(self).model_validate(data)
+                except ValidationError as exc:
+                    errs = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+                    raise ValueError(f"[[{what}]] {v.name!r} sets an invalid recipe: {errs}") from None
+        return self

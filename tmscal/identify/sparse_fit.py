@@ -365,12 +365,14 @@ def physics_families(roles: Roles, units: dict) -> list[dict]:
     """The physics term families the channels' units allow (``library.families = [{kind =
     "physics"}]``): heat carried by each flow between each state temperature and every other
     temperature (advection), heat rejected by air a speed drives (ram air, against the first
-    temperature disturbance as the ambient), Joule heat of each current."""
+    temperature disturbance as the ambient), Joule heat of each current, and the power of each
+    voltage (``V²``: an input in V drives a heater)."""
     temps = [c for c in roles.all if is_temperature(units[c])]
     states_t = [c for c in roles.states if is_temperature(units[c])]
     flows = [c for c in [*roles.inputs, *roles.disturbances, *roles.outputs] if is_flow(units[c])]
     speeds = [c for c in [*roles.inputs, *roles.disturbances] if quantity(units[c]) == "speed"]
     currents = [c for c in [*roles.inputs, *roles.disturbances] if quantity(units[c]) == "current"]
+    voltages = [c for c in [*roles.inputs, *roles.disturbances] if quantity(units[c]) == "voltage"]
     ambient = next((c for c in roles.disturbances if is_temperature(units[c])), None)
     out = []
     pairs = [[a, b] for a in states_t for b in temps if b != a and not (b in states_t and b < a)]
@@ -381,32 +383,46 @@ def physics_families(roles: Roles, units: dict) -> list[dict]:
         out += [{"kind": "ram_air", "temps": others, "ambient": ambient, "speed": v} for v in speeds]
     if currents:
         out.append({"kind": "joule", "currents": currents})
+    if voltages:  # a voltage drives a heater: its power is V²/R
+        out.append({"kind": "products", "a": voltages, "b": voltages})
     return out
+
+
+def physics_replaces(roles: Roles, units: dict) -> list[str]:
+    """The inputs and disturbances whose physics term replaces their linear term: a voltage or a
+    current heats through its square."""
+    return [c for c in [*roles.inputs, *roles.disturbances] if quantity(units[c]) in ("voltage", "current")]
 
 
 def relaxation_start(setup: FitSetup, train: list[Piece], tau: float) -> np.ndarray | None:
     """A stable first guess for output-error refinement: each state relaxing with time constant
-    ``tau`` towards its static least-squares fit on the inputs and disturbances,
-    ``ẋ_j = (K_j·w + c_j − x_j)/τ`` (in the rescaled channels the terms read).
+    ``tau`` towards its static least-squares fit on the library terms that read no state or
+    output (the inputs, disturbances and their functions: ``u``, ``u²``, the constant),
+    ``ẋ_j = (Σ_k K_jk·φ_k(u, d) − x_j)/τ`` (in the rescaled channels the terms read).
 
     Returns
     -------
     ndarray, shape (n_terms, n_x), or None
-        None when the state library lacks a linear term of a state or of an input or
-        disturbance, or the constant.
+        None when the state library lacks a linear term of a state, or every term reads a state.
     """
-    roles, names = setup.roles, setup.library.names
-    w_names = [*roles.inputs, *roles.disturbances]
-    needed = [*roles.states, *w_names, "1"]
-    if any(n not in names for n in needed):
+    roles, lib = setup.roles, setup.library
+    names = lib.names
+    if any(x not in names for x in roles.states):
         return None
-    cols = [_scaled_cols([roles.states, roles.inputs, roles.disturbances], [p.x, p.u, p.d], setup.rescales) for p in train]
-    W = np.vstack([np.column_stack([c[n] for n in w_names] + [np.ones(len(c[roles.states[0]]))]) for c in cols])
+    dynamic = set(roles.states) | set(roles.outputs)
+    static = [k for k, t in enumerate(lib.terms) if not set(t.variables) & dynamic]
+    if not static:
+        return None
+    chans = [roles.states, roles.inputs, roles.disturbances]
+    Phi, X = [], []
+    for p in train:
+        cols = _scaled_cols(chans, [p.x, p.u, p.d], setup.rescales)
+        theta = _theta(lib, {**cols, **{o: np.zeros(p.n) for o in roles.outputs}})
+        Phi.append(theta[:, static])
+        X.append(np.column_stack([cols[x] for x in roles.states]))
+    K = np.linalg.lstsq(np.vstack(Phi), np.vstack(X), rcond=None)[0]  # (n_static, n_x)
     coef = np.zeros((len(names), len(roles.states)))
     for j, x in enumerate(roles.states):
-        target = np.concatenate([c[x] for c in cols])
-        k = np.linalg.lstsq(W, target, rcond=None)[0]
         coef[names.index(x), j] = -1.0 / tau
-        for i, n in enumerate([*w_names, "1"]):
-            coef[names.index(n), j] = k[i] / tau
+        coef[static, j] = K[:, j] / tau
     return coef
