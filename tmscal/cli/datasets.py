@@ -115,7 +115,8 @@ def show(name: str = typer.Argument(..., help="Dataset name."), store_dir: Path 
         out.print("gaps filled: none" if not gaps else f"gaps filled: {safe(gaps)}")
     resampling = prov.get("resampling")
     if isinstance(resampling, dict) and isinstance(resampling.get("step"), (int, float)):
-        out.print(f"resampled on a {resampling['step']:g} s step")
+        reason = resampling.get("reason")
+        out.print(f"resampled on a {resampling['step']:g} s step" + (f" ({safe(reason)})" if reason else ""))
     for s in prov.get("sources", []) if isinstance(prov.get("sources"), list) else []:
         if isinstance(s, dict):
             out.print(f"source {safe(s.get('path', s.get('file')))}  sha256 {safe(s.get('sha256'))}")
