@@ -185,3 +185,50 @@ def test_runs_of_the_same_second_get_distinct_directories(tmp_path):
     finals = [r.finish("ok") for r in runs]
     assert [f.name for f in finals] == [runs[0].started, f"{runs[0].started}-1", f"{runs[0].started}-2"]
     assert (tmp_path / "r" / "latest").resolve() == finals[-1].resolve()
+
+
+# -- channel names that are not identifiers ---------------------------------------------------
+
+
+def test_channel_names_that_are_not_identifiers_work_from_ingest_to_identify(work, capsys):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    n = 400
+    u = np.repeat(rng.uniform(0, 1, n // 20), 20)
+    y = np.empty(n)
+    y[0] = 20.0
+    for k in range(n - 1):
+        y[k + 1] = y[k] + 0.05 * (20 + 30 * u[k] - y[k])
+    y += rng.normal(0, 0.01, n)
+    src = work / "odd.csv"
+    src.write_text("t [s],valve pos [1],T-out [degC]\n" + "".join(f"{k},{a},{b}\n" for k, (a, b) in enumerate(zip(u, y))))
+    base = ["--store", str(work / "store"), "--out", str(work / "reports"), "--quiet"]
+    assert run(["ingest", str(src), "--dataset", "odd", *base]) == 0
+    code = run(["identify", str(RECIPES / "template-sindy.toml"), "--dataset", "odd", *base,
+                "--set", 'channels.states=["T-out"]', "--set", 'channels.inputs=["valve pos"]',
+                "--set", "refine.enabled=false", "--set", "compare=[]", "--set", "optimizer.thresholds=[0.01]"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads((work / "reports" / "template-sindy" / "latest" / "summary.json").read_text())
+    assert list(summary["metrics"]["states"]) == ["T-out"]  # the user's name, not the sanitised one
+    assert summary["metrics"]["states"]["T-out"]["test_sim_rmse"] < 0.5
+
+
+def test_casadi_names_are_valid_for_any_model_name():
+    import casadi as ca
+    import numpy as np
+
+    from tmscal.models.linearise import linearise
+    from tmscal.models.protocol import Model, Signal, casadi_name
+    from tmscal.models.simulate import simulate
+
+    for name in ["T-out", "T out", "1st", "jac", "__", "Vorlauf/Rücklauf", "a__b", ""]:
+        assert ca.Function(casadi_name(name, "f"), [ca.SX.sym("x")], [ca.SX.sym("x") * 0]).name()
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    m = Model.from_expressions("T-out model", x=x, u=u, d=ca.SX.sym("d", 0), p=ca.SX.sym("p", 0), xdot=-x + u, y=x,
+                               states=[Signal("T-out")], inputs=[Signal("valve pos")], disturbances=[], outputs=[Signal("T-out")],
+                               params=[], p_value=[])
+    t = np.arange(5.0)
+    for method in ("rk4", "cvodes"):
+        assert simulate(m, t, [1.0], np.zeros((5, 1)), np.zeros((5, 0)), method=method).status == "ok"
+    assert linearise(m, [1.0], [0.0], []).A[0, 0] == -1.0

@@ -54,7 +54,7 @@ class Recipe(Section):
 
     kind: str
     dataset: str | None = None
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
     description: str = ""
     channels: ChannelRoles = Field(default_factory=ChannelRoles)
     acceptance: dict[str, str] = Field(default_factory=dict)
@@ -167,6 +167,7 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
     data = apply_overrides(data, list(overrides))
     if dataset is not None:
         data["dataset"] = dataset
+    _check_finite(data, str(path))
     kind = data.get("kind")
     if kind is None:
         raise ConfigError(f"{path}: missing key 'kind' (one of {', '.join(kinds_of(command)) or 'none yet'})")
@@ -181,6 +182,16 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
         parse_threshold(rule, key, path)
     _check_variants(cls, recipe, str(path))
     return recipe
+
+
+def _check_finite(value, where: str, key: str = "") -> None:
+    """No NaN or infinity anywhere in a recipe (TOML writes them ``nan``, ``inf``): every
+    number a recipe sets is a finite setting or threshold."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}: key {key!r} is {value}; a recipe takes finite numbers only")
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in items:
+        _check_finite(v, where, f"{key}[{k}]" if isinstance(k, int) else f"{key}.{k}" if key else str(k))
 
 
 def validate(cls: type[Recipe], data: dict, where: str) -> Recipe:

@@ -80,7 +80,9 @@ def _one(err: dict, model) -> str:
     if kind == "literal_error":
         return f"key {key!r}: {given} is not allowed; use {(err.get('ctx') or {}).get('expected', 'another value')}"
     msg = str(err.get("msg", "")).splitlines()[0] if err.get("msg") else kind
-    msg = msg.removeprefix("Value error, ").removeprefix("Assertion failed, ")
+    if kind in ("value_error", "assertion_error"):  # a validator's own sentence says what is wrong
+        msg = msg.removeprefix("Value error, ").removeprefix("Assertion failed, ")
+        return msg if not loc else f"key {key!r}: {msg}"
     if msg.startswith("Input should be "):
         msg = "expected " + msg.removeprefix("Input should be ")
     return f"key {key!r}: {given} given; {msg[:1].lower() + msg[1:]}"

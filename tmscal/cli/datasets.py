@@ -43,7 +43,7 @@ def list_(store_dir: Path = O.Store) -> None:
     """List the datasets in the store and the shipped ones."""
     damaged: list = []
     found = store.list_datasets(store_dir, damaged)
-    table = Table(title="datasets", caption=f"store: {store_root(store_dir)}; shipped: {shipped_datasets()}")
+    table = Table(title="datasets", caption=f"store: {safe(store_root(store_dir))}; shipped: {safe(shipped_datasets())}")
     table.add_column("name", no_wrap=True)
     for col in ("cases", "samples", "channels", "dt (s)", "duration (s)"):
         table.add_column(col, justify="right")
@@ -84,7 +84,7 @@ def show(name: str = typer.Argument(..., help="Dataset name."), store_dir: Path 
         f"{sum(d for _, d in stats):g} s in all, " + ("not uniformly sampled" if dt is None else f"every {dt:g} s")
     )
     if meta.get("content_sha256"):
-        out.print(f"content sha256 {meta['content_sha256']}")
+        out.print(f"content sha256 {safe(meta['content_sha256'])}")
 
     gaps = prov.get("gaps_filled", {})
     gaps = gaps if isinstance(gaps, dict) else {}

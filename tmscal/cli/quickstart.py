@@ -14,7 +14,7 @@ from pathlib import Path
 from rich.table import Table
 
 from tmscal.cli import options as O
-from tmscal.cli.common import console
+from tmscal.cli.common import console, safe
 from tmscal.cli.main import app
 from tmscal.paths import repo_root, shipped_recipes
 
@@ -62,7 +62,7 @@ def quickstart(out: Path = O.Out, quiet: bool = O.Quiet, jobs: int = O.Jobs) -> 
         t0 = time.perf_counter()
         if "argv" in step:
             if not quiet:
-                console.rule(f"tmscal {' '.join(step['argv'][:2])}")
+                console.rule(safe(f"tmscal {' '.join(step['argv'][:2])}"))
             step["code"] = run_cli(step["argv"] + (["--quiet"] if quiet else []))
         run_dir = _latest(out, step["name"])
         summary = json.loads((run_dir / "summary.json").read_text()) if run_dir and "argv" in step else {}
@@ -80,5 +80,5 @@ def quickstart(out: Path = O.Out, quiet: bool = O.Quiet, jobs: int = O.Jobs) -> 
     for r in rows:
         table.add_row(r["name"], r["command"], r["status"], str(r["exit_code"]), f"{r['wall_s']:.1f}")
     console.print(table)
-    console.print(f"overview: {index}")
+    console.print(f"overview: {safe(index)}")
     return 0 if all(r["exit_code"] == 0 for r in rows) else max(r["exit_code"] for r in rows)

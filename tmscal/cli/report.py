@@ -8,6 +8,7 @@ import typer
 
 from tmscal.cli.main import app
 from tmscal.report import render_run
+from tmscal.text import printable
 
 
 @app.command("report")
@@ -15,4 +16,4 @@ def report(
     run_dir: Path = typer.Argument(..., help="A run directory, reports/<name>/<timestamp> (or reports/<name>/latest)."),
 ) -> None:
     """Re-render a run's report from its summary.json and artifacts; nothing is recomputed."""
-    typer.echo(render_run(run_dir))
+    typer.echo(printable(render_run(run_dir)))

@@ -291,7 +291,9 @@ def _numeric(raw: RawSource, column: str, values: np.ndarray) -> np.ndarray:
         return values
     if values.dtype.kind in "iub":
         return values.astype(float)
-    raise DataError(f"expected numbers, found {values.dtype} values", file=raw.path, column=column, row=raw.row(0))
+    text = pd.to_numeric(pd.Series(values, dtype="object"), errors="coerce").isna().to_numpy() & pd.notna(values)
+    i = int(np.argmax(text)) if text.any() else 0
+    raise DataError(f"expected a number, found {values[i]!r}", file=raw.path, column=column, row=raw.row(i))
 
 
 def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.ChannelSpec) -> np.ndarray:
@@ -361,6 +363,9 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
 
     cols = raw.columns
     n_rows = raw.n_rows
+    if case_column and case_column not in cols:
+        raise DataError(f"--case-column {case_column!r}: the file has no such column; it has {', '.join(raw.names)}",
+                        file=raw.path, column=case_column)
     if n_rows == 0:
         raise DataError("the file holds no samples", file=raw.path)
     if case_column:
@@ -456,6 +461,10 @@ def _median_step(s: _Stream) -> float:
     return float(np.median(d)) if d.size else np.inf
 
 
+MAX_RESAMPLED_FACTOR = 100
+"""Resampling may make at most this many times the recorded samples (or a million)."""
+
+
 def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Path):
     """All streams on one grid per case, spanning the time every stream covers.
 
@@ -469,6 +478,13 @@ def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Pa
     if (end < start).any():
         raise DataError(
             f"the channel groups' recordings do not overlap in time in case {int(np.argmax(end < start))}", file=path
+        )
+    n_grid = int(np.sum(np.floor((end - start) / step + 1e-9) + 1))
+    n_source = max(len(s.t) for s in streams)
+    if n_grid > max(MAX_RESAMPLED_FACTOR * n_source, 1_000_000):
+        raise ConfigError(
+            f"{path}: --resample {step:g} s would make {n_grid} samples from {n_source}; choose a step nearer the "
+            f"recording's own ({_median_step(streams[0]):g} s)"
         )
     g_case, t = R.grid(start, end, step)
     # one key for all cases: each case shifted past the previous one's end, so one

@@ -67,8 +67,8 @@ class Realism:
 
     def scaled(self, noise: float = 1.0, jitter: float = 1.0) -> "Realism":
         """Noise amplitudes times ``noise``, ripple amplitudes times ``jitter`` (0 turns either off)."""
-        if noise < 0 or jitter < 0:
-            raise ConfigError(f"noise and jitter scales must be >= 0, got {noise} and {jitter}")
+        if not (0 <= noise < float("inf") and 0 <= jitter < float("inf")):
+            raise ConfigError(f"noise and jitter scales must be finite and >= 0, got {noise} and {jitter}")
         return Realism(self.noise_T * noise, self.noise_flow * noise, self.jitter_T * jitter, self.jitter_flow * jitter)
 
 

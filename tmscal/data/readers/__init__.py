@@ -256,7 +256,8 @@ def read_source(path, *, columns=None, text_columns=(), sep=None, decimal=None, 
 
     path = Path(path)
     if not path.is_file():
-        raise DataError("no such file", file=path)
+        raise DataError("is a directory, not a log file" if path.is_dir() else
+                        "not a regular file (a device or a pipe?)" if path.exists() else "no such file", file=path)
     suffix = path.suffix.lower()
     if suffix in (".csv", ".txt", ".tsv"):
         return csv.read(path, columns=columns, text_columns=text_columns, sep=sep, decimal=decimal)
