@@ -241,12 +241,14 @@ def _read(path: Path, cmap, case_column, sep, decimal) -> RawSource:
 
 
 def _auto_map(raw: RawSource, case_column) -> cm.ChannelMap:
-    """Every column a channel of role ``output`` in the unit the file states."""
-    time = None if raw.signals else next((n for n in raw.names if _is_time_name(n)), None)
+    """Every column a channel of role ``output`` in the unit the file states (of the columns the
+    reader could read: a .mat file's empty or 2-D variables are not channels)."""
+    readable = [n for n in raw.names if n in raw.columns or n in raw.signals]
+    time = None if raw.signals else next((n for n in readable if _is_time_name(n)), None)
     channels = {}
     if time:
         channels[time] = {"role": "time", "source": time}
-    for n in raw.names:
+    for n in readable:
         if n in (time, case_column):
             continue
         if n in ("case", "t"):

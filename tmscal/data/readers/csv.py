@@ -33,8 +33,10 @@ from tmscal.errors import ConfigError, DataError
 SEPARATORS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "\\t": "\t"}
 DECIMALS = (".", ",")
 SNIFF_LINES = 50
-BLOCK_BYTES = 16 << 20
+BLOCK_BYTES = 4 << 20
 """pyarrow's block: the unit streamed and converted at a time (and the longest row it takes)."""
+MAX_EXPECTED_ROWS = 1 << 23
+"""The most rows a numeric column's buffer starts with (it grows by half beyond)."""
 NULL_VALUES = frozenset(pacsv.ConvertOptions().null_values)
 _NUMBER = re.compile(r"^[+-]?(\d+([.,]\d*)?|[.,]\d+)([eE][+-]?\d+)?$")
 _DECIMAL_COMMA = re.compile(r"^[+-]?\d*,\d+([eE][+-]?\d+)?$")
@@ -174,11 +176,14 @@ class _Stream:
         self.sep, self.decimal, self.skip, self.encoding, self.line_of = sep, decimal, skip, encoding, line_of
         # a block must hold a whole row; rows far longer than the sampled ones are refused below
         self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))
+        # rows the file holds if its rows are like the sampled ones (capped: a guess, not a promise)
+        self.expected_rows = int(min(path.stat().st_size / max(longest * 0.8, 1.0) + 16, MAX_EXPECTED_ROWS))
 
     def read(self, types, convert) -> dict[str, np.ndarray]:
         """Every wanted column as numpy: ``convert(name, text cells, first row index)`` per block
         when given, else pyarrow's own conversion (:class:`_ConversionError` if it refuses)."""
-        chunks: dict[str, list[np.ndarray]] = {n: [] for n in self.wanted}
+        columns = {n: _Column(self.expected_rows) for n in self.wanted}
+        pool = pa.default_memory_pool()
         try:
             reader = pacsv.open_csv(
                 self.path,
@@ -200,15 +205,17 @@ class _Stream:
                     break
                 for n in self.wanted:
                     cells = batch.column(self.raw[n]).to_numpy(zero_copy_only=False)
-                    chunks[n].append(cells if convert is None else convert(n, cells, n_rows))
+                    columns[n].append(cells if convert is None else convert(n, cells, n_rows))
                 n_rows += batch.num_rows
+                del batch
+                pool.release_unused()  # arrow keeps freed blocks for reuse; the next block needs few
         except pa.ArrowInvalid as exc:
             if "conversion error" in str(exc) and convert is None:
                 raise _ConversionError from None
             raise self._parse_error(exc) from None
         except UnicodeDecodeError as exc:
             raise DataError(f"not {self.encoding} text: {exc.reason}", file=self.path) from None
-        return {n: _concatenate(chunks.pop(n)) for n in list(chunks)}
+        return {n: columns.pop(n).array() for n in list(columns)}
 
     def _parse_error(self, exc: Exception) -> DataError:
         """A :class:`DataError` at the first line that is too long or whose field count differs
@@ -236,20 +243,37 @@ class _Stream:
         return DataError(f"cannot parse as CSV: {str(exc).splitlines()[0]}", file=self.path)
 
 
-def _concatenate(chunks: list[np.ndarray]) -> np.ndarray:
-    """One array from a column's blocks, each block released as soon as it is copied."""
-    if len(chunks) == 1:
-        return chunks.pop()
-    if not chunks:
-        return np.zeros(0)
-    dtype = np.result_type(*chunks) if all(c.dtype.kind != "O" for c in chunks) else object
-    out = np.empty(sum(len(c) for c in chunks), dtype=dtype)
-    at = 0
-    while chunks:
-        c = chunks.pop(0)
-        out[at:at + len(c)] = c
-        at += len(c)
-    return out
+class _Column:
+    """A column filled block by block: numbers into one buffer grown as needed (one allocation
+    the size of the result, not many the size of a block, which the allocator would keep);
+    text into a list of blocks."""
+
+    def __init__(self, expected_rows: int):
+        self.expected, self.n = expected_rows, 0
+        self.buffer: np.ndarray | None = None
+        self.text: list[np.ndarray] = []
+
+    def append(self, cells: np.ndarray) -> None:
+        if cells.dtype.kind not in "fiub" or self.text:
+            self.text.append(cells)
+            return
+        if self.buffer is None:
+            self.buffer = np.empty(max(self.expected, len(cells)), dtype=float)
+        if self.n + len(cells) > len(self.buffer):
+            grown = np.empty(max(int(len(self.buffer) * 1.5), self.n + len(cells)), dtype=float)
+            grown[: self.n] = self.buffer[: self.n]
+            self.buffer = grown
+        self.buffer[self.n: self.n + len(cells)] = cells
+        self.n += len(cells)
+
+    def array(self) -> np.ndarray:
+        if self.text:  # a text column (timestamps, labels): its blocks joined, numbers and all
+            head = [] if self.buffer is None else [self.buffer[: self.n].astype(object)]
+            return np.concatenate(head + self.text) if head or len(self.text) > 1 else self.text[0]
+        if self.buffer is None:
+            return np.zeros(0)
+        self.buffer.resize(self.n, refcheck=False)  # in place: the memory past n is given back
+        return self.buffer
 
 
 def _unit_row(fields: list[str]) -> list[str] | None:
