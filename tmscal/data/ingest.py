@@ -269,12 +269,14 @@ def _read(path: Path, cmap, case_column, sep, decimal) -> RawSource:
 
 
 def _auto_map(raw: RawSource, case_column) -> cm.ChannelMap:
-    """Every column a channel of role ``output`` in the unit the file states."""
-    time = None if raw.signals else next((n for n in raw.names if _is_time_name(n)), None)
+    """Every column a channel of role ``output`` in the unit the file states (of the columns the
+    reader could read: a .mat file's empty or 2-D variables are not channels)."""
+    readable = [n for n in raw.names if n in raw.columns or n in raw.signals]
+    time = None if raw.signals else next((n for n in readable if _is_time_name(n)), None)
     channels = {}
     if time:
         channels[time] = {"role": "time", "source": time}
-    for n in raw.names:
+    for n in readable:
         if n in (time, case_column):
             continue
         if n in ("case", "t"):
@@ -319,7 +321,9 @@ def _numeric(raw: RawSource, column: str, values: np.ndarray) -> np.ndarray:
         return values
     if values.dtype.kind in "iub":
         return values.astype(float)
-    raise DataError(f"expected numbers, found {values.dtype} values", file=raw.path, column=column, row=raw.row(0))
+    text = pd.to_numeric(pd.Series(values, dtype="object"), errors="coerce").isna().to_numpy() & pd.notna(values)
+    i = int(np.argmax(text)) if text.any() else 0
+    raise DataError(f"expected a number, found {values[i]!r}", file=raw.path, column=column, row=raw.row(i))
 
 
 def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.ChannelSpec) -> np.ndarray:
@@ -389,6 +393,9 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
 
     cols = raw.columns
     n_rows = raw.n_rows
+    if case_column and case_column not in cols:
+        raise DataError(f"--case-column {case_column!r}: the file has no such column; it has {', '.join(raw.names)}",
+                        file=raw.path, column=case_column)
     if n_rows == 0:
         raise DataError("the file holds no samples", file=raw.path)
     if case_column:
@@ -484,6 +491,10 @@ def _median_step(s: _Stream) -> float:
     return float(np.median(d)) if d.size else np.inf
 
 
+MAX_RESAMPLED_FACTOR = 100
+"""Resampling may make at most this many times the recorded samples (or a million)."""
+
+
 def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Path):
     """All streams on one grid per case, spanning the time every stream covers.
 
@@ -497,6 +508,13 @@ def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Pa
     if (end < start).any():
         raise DataError(
             f"the channel groups' recordings do not overlap in time in case {int(np.argmax(end < start))}", file=path
+        )
+    n_grid = int(np.sum(np.floor((end - start) / step + 1e-9) + 1))
+    n_source = max(len(s.t) for s in streams)
+    if n_grid > max(MAX_RESAMPLED_FACTOR * n_source, 1_000_000):
+        raise ConfigError(
+            f"{path}: --resample {step:g} s would make {n_grid} samples from {n_source}; choose a step nearer the "
+            f"recording's own ({_median_step(streams[0]):g} s)"
         )
     g_case, t = R.grid(start, end, step)
     # one key for all cases: each case shifted past the previous one's end, so one
