@@ -43,6 +43,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tmscal.errors import ConfigError
+from tmscal.models.casadi_tools import cached
 from tmscal.models.compiled import DEFAULT_FLAGS, compile_functions
 from tmscal.models.protocol import Model
 from tmscal.models.simulate import choose_substeps, eigenvalues, simulate
@@ -461,10 +462,11 @@ class OCP:
 
     # the NLP -----------------------------------------------------------------------------
     def _constants(self) -> np.ndarray:
-        """What the per-interval functions take besides ``v`` and ``q``: step, scaling, weights
-        (inputs, not constants, so one compiled function serves every horizon, bound and weight)."""
+        """What the per-interval functions take besides ``v`` and ``q``: step, scaling, weights and the
+        model's parameters (inputs, not constants, so one compiled function serves every horizon,
+        bound, weight and parameter set of a model)."""
         return np.concatenate([[self.dt, 1.0 / self.T], self.x_off, self.x_sc, self.u_off,
-                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u])
+                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.model.p])
 
     def _interval_functions(self) -> dict:
         """Per-interval SX functions of ``v = [xs_k; us_k; xs_{k+1}]``, ``q = [d_k; r_k]`` and the
@@ -475,14 +477,14 @@ class OCP:
         k = ca.SX.sym("k", len(self._constants()))
         parts, i = {}, 0
         for name, n in (("dt", 1), ("invT", 1), ("x_off", nx), ("x_sc", nx), ("u_off", nu), ("u_sc", nu),
-                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu)):
+                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(m.p))):
             parts[name], i = k[i : i + n], i + n
         xs, us, xn_s = v[:nx], v[nx : nx + nu], v[nx + nu :]
         x = parts["x_off"] + parts["x_sc"] * xs
         u = parts["u_off"] + parts["u_sc"] * us
         xn = parts["x_off"] + parts["x_sc"] * xn_s
         d, r = q[:nd], q[nd:]
-        p = ca.DM(m.p)
+        p = parts["p"]
         h = parts["dt"] / self.M
         xe = x
         for _ in range(self.M):
@@ -511,6 +513,23 @@ class OCP:
                              [ca.triu(ca.hessian(sigma * L + ca.dot(lam, gk), v)[0])], opts),
         }
 
+    def _functions(self):
+        """The per-interval functions (compiled when asked), built once per process for a model,
+        sub-step count and structure: a sweep of horizons and bounds reuses them."""
+        jit = self.jit and self.derivatives == "assembled"
+        key = ("ocp-interval", self.M, tuple(self.yc_idx), tuple(self.track_idx), bool(np.any(self.effort_w)),
+               float(self.cost.effort_exponent), jit, self.jit_flags if jit else ())
+
+        def build():
+            fns = self._interval_functions()
+            report = None
+            if jit:
+                compiled, report = compile_functions(fns, flags=self.jit_flags)
+                fns.update({k: fn for k, fn in compiled.items() if fn is not None})
+            return fns, report
+
+        return cached(key, self.model, build)
+
     def _build(self) -> None:
         nx, nu, nd, N, nr = self.nx, self.nu, self.nd, self.N, self.n_r
         nb = nx + nu
@@ -520,11 +539,7 @@ class OCP:
         self.n_p = nx + N * nd + N * nr + nu
         w = ca.MX.sym("w", self.n_w)
         P = ca.MX.sym("P", self.n_p)
-        fns = self._interval_functions()
-        self.compile_report = None
-        if self.jit and self.derivatives == "assembled":
-            compiled, self.compile_report = compile_functions(fns, flags=self.jit_flags)
-            fns.update({k: fn for k, fn in compiled.items() if fn is not None})
+        fns, self.compile_report = self._functions()
         self._fns = fns
         self._k = ca.DM(self._constants())
         V, Q = self._windows(w, P)

@@ -550,4 +550,9 @@ def run_sindy(recipe: SindyRecipe, ctx):
     if ctx.artifacts is not None:
         for g, m in res.selected.models.items():
             m.save(ctx.artifacts / ("model.json" if g is None else f"model-{g}.json"))
+        # the candidates not selected too (a controller may want the global model of a switched run)
+        for sel in res.candidates:
+            if sel is not res.selected:
+                for g, m in sel.models.items():
+                    m.save(ctx.artifacts / "candidates" / sel.kind / ("model.json" if g is None else f"model-{g}.json"))
     return metrics(res), document(res), {"name": res.dataset.name, "sha256": res.dataset.content_sha256()}

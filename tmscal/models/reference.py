@@ -49,6 +49,8 @@ class ModelRef(Section):
     plant: str | None = Field(default=None, description="a plant's own equations (tmscal.plants.registry)")
     params: dict[str, float] = Field(default_factory=dict, description="plant parameters overriding the nominal ones")
     configuration: str | None = Field(default=None, description="which of a run's per-configuration models")
+    candidate: str | None = Field(default=None, description="a run's candidate other than the selected one "
+                                                            "('global', 'per_configuration', 'switched')")
     commands: bool = Field(default=True, description="inputs are the commands; each actuator lag is a state")
 
     @model_validator(mode="after")
@@ -60,12 +62,15 @@ class ModelRef(Section):
             raise ValueError("model.params applies to model.plant only")
         if self.configuration is not None and self.plant is not None:
             raise ValueError("model.configuration applies to identified models (run or artifact), not to a plant")
+        if self.candidate is not None and self.run is None:
+            raise ValueError("model.candidate applies to model.run only")
         return self
 
     def describe(self) -> str:
         if self.plant is not None:
             return f"plant {self.plant!r}" + (f" with {len(self.params)} parameters overridden" if self.params else "")
         what = f"run {self.run!r}" if self.run is not None else f"artifact {self.artifact}"
+        what += f", candidate {self.candidate!r}" if self.candidate else ""
         return what + (f", configuration {self.configuration!r}" if self.configuration else "")
 
 
@@ -210,13 +215,13 @@ def resolve_model(ref: ModelRef, *, out_root: str | os.PathLike = "reports", sto
                              notes=[f"the plant's own equations ({ref.plant}): trusted over the plant's whole box"])
     if ref.run is not None:
         run_dir = find_run(ref.run, out_root)
-        artifact, configurations = _run_artifact(run_dir, ref.configuration)
+        artifact, configurations = _run_artifact(run_dir, ref.configuration, ref.candidate)
         configuration, source = ref.configuration, "run"
     else:
         artifact = Path(ref.artifact)
         if not artifact.is_file():
             raise NotFoundError(f"model artifact {artifact} does not exist")
-        run_dir = artifact.parent.parent if artifact.parent.name == "artifacts" and (artifact.parent.parent / "summary.json").is_file() else None
+        run_dir = _run_of(artifact)
         configurations = _configurations(artifact.parent) if run_dir is not None else []
         configuration = ref.configuration or _configuration_of(artifact)
         source = "artifact"
@@ -224,10 +229,11 @@ def resolve_model(ref: ModelRef, *, out_root: str | os.PathLike = "reports", sto
 
     model = load_model(artifact, commands=ref.commands)
     stem = run_dir.parent.name if run_dir is not None and ref.run is not None else artifact.stem
-    model.name = valid_name(f"{stem}_{configuration}" if configuration else stem)
+    label = "_".join(x for x in (stem, ref.candidate if ref.run is not None else None, configuration) if x)
+    model.name = valid_name(label)
     out = ResolvedModel(model, ref, source, configuration, configurations, artifact=artifact, run_dir=run_dir)
     out.provenance = {"source": source, "artifact": str(artifact), "artifact_sha256": _sha256(artifact),
-                      "configuration": configuration, "commands": ref.commands}
+                      "configuration": configuration, "candidate": ref.candidate, "commands": ref.commands}
     if run_dir is None:
         out.notes.append(f"{artifact} is not inside a run's artifacts/: its training data, and so its trusted range, are unknown")
         return out
@@ -282,6 +288,14 @@ def _summary(run_dir: Path) -> dict:
     return summary
 
 
+def _run_of(artifact: Path) -> Path | None:
+    """The run directory an artifact lies in (``<run>/artifacts/…``), or None."""
+    for parent in artifact.resolve().parents:
+        if parent.name == "artifacts" and (parent.parent / "summary.json").is_file():
+            return parent.parent
+    return None
+
+
 def _configurations(artifacts: Path) -> list[str]:
     return sorted(p.stem[len("model-"):] for p in artifacts.glob("model-*.json"))
 
@@ -290,10 +304,18 @@ def _configuration_of(artifact: Path) -> str | None:
     return artifact.stem[len("model-"):] if artifact.stem.startswith("model-") else None
 
 
-def _run_artifact(run_dir: Path, configuration: str | None) -> tuple[Path, list[str]]:
-    """The model file of a run for ``configuration`` and the configurations the run holds."""
-    _summary(run_dir)
+def _run_artifact(run_dir: Path, configuration: str | None, candidate: str | None = None) -> tuple[Path, list[str]]:
+    """The model file of a run for ``configuration`` (of ``candidate``, default the selected one)
+    and the configurations it holds."""
+    summary = _summary(run_dir)
     art = run_dir / "artifacts"
+    selected = (summary.get("metrics") or {}).get("model_selected")
+    if candidate is not None and candidate != selected:
+        others = sorted(p.name for p in (art / "candidates").glob("*") if p.is_dir())
+        art = art / "candidates" / candidate
+        if not art.is_dir():
+            raise ConfigError(f"run {run_dir} has no candidate {candidate!r}: it selected {selected!r}"
+                              + (f" and kept {', '.join(others)}" if others else " and kept no other candidate"))
     configs = _configurations(art)
     glob = art / "model.json"
     if configuration is None:

@@ -377,6 +377,7 @@ def _model(params: dict | None, energy: bool) -> Model:
             "split": SPLIT,
             "integrator_reason": "actuator lags (1.2-3 s) are the fastest modes next to thermal masses of minutes; "
             "hydraulics are algebraic, so fixed-step RK4 with a few sub-steps per 1 s sample is stable and accurate",
+            "actuator_states": {"V1_pos": "V1", "V2_pos": "V2", "V3_pos": "V3", "n_ED": "P_ED", "n_Bat": "P_Bat"},
         },
     )
 

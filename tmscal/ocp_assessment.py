@@ -1,0 +1,617 @@
+"""``tmscal assess-ocp``: the thesis's optimal-control assessment (§3.2, §4.3), solved where it failed.
+
+Recipe kind ``ocp``. The model of ``[model]`` (an identified model by run, an artifact, or a plant)
+goes into the direct-multiple-shooting OCP of :mod:`tmscal.control.ocp`, from the start of a hot
+and a cold dataset case with that case's disturbances over the horizon, for a sweep of horizons
+``T`` and interval counts ``N`` under a wall-time budget. Then the ``T = 1800 s`` optimum is
+replayed open loop on the plant that made the data and compared with the oracle (the same OCP on
+the plant's own equations under the same bounds), under the trusted box and the plant's full box.
+
+Metrics (``summary.json``): ``runs.<T>_<N>_<case>.{status, iterations, solve_s, objective,
+input_std_frac, T_bat_end, T_bat_end_constant_inputs}``, ``solved_fraction`` (``Solve_Succeeded``
+only), ``acceptable_fraction``, ``skipped``, and ``replay.<box>.<case>.*``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from tmscal.control.ocp import OCP, Bounds, Cost, evaluate_cost, operating_points
+from tmscal.control.ocp_bounds import actuator_states, check_input_box, full_box, ocp_box
+from tmscal.data import store as S
+from tmscal.errors import ConfigError
+from tmscal.models.protocol import Model
+from tmscal.models.reference import ModelRef, ResolvedModel, resolve_model
+from tmscal.models.simulate import simulate
+from tmscal.recipes import Recipe, Section, register, runner
+
+THESIS_LIMITS = {"T_1": (-15.0, 50.0), "T_*": (-math.inf, 70.0), "m_*": (0.0, 30.0)}
+"""§3.2: battery −15…50 °C, other temperatures ≤ 70 °C, every flow 0–30 l/min."""
+
+
+# --- the recipe ----------------------------------------------------------------------------
+class CostSpec(Section):
+    track: dict[str, float] = Field(default_factory=lambda: {"T_1": 1.0}, description="output -> weight of (y - ref)^2")
+    reference: dict[str, float] = Field(default_factory=lambda: {"T_1": 25.0}, description="T_ref per tracked output")
+    effort: dict[str, float] = Field(default_factory=dict, description="input -> weight of (u/range)^exponent per s")
+    effort_exponent: float = Field(default=3.0, gt=0)
+    moves: dict[str, float] = Field(default_factory=dict, description="input -> weight of (Δu/range)^2 per interval")
+
+
+class PlantSpec(Section):
+    name: str = "bev"
+    params: dict[str, float] | None = Field(default=None, description="default: the dataset's true plant (its provenance)")
+
+
+class CasesSpec(Section):
+    select: dict[str, dict[str, Any]] = Field(
+        default_factory=lambda: {"hot": {"climate": "hot"}, "cold": {"climate": "cold"}},
+        description="case name -> case attributes to match (the first matching case), or {case = index}")
+    configuration: str | None = Field(default=None, description="only cases of this configuration (default: the model's)")
+    start_s: float = Field(default=0.0, ge=0)
+
+
+class BoundsSpec(Section):
+    mode: Literal["trusted", "plant"] = Field(default="trusted", description="the box of the sweep")
+    margin: float = Field(default=0.05, ge=0, description="training range widened by this share of its width per side")
+    configuration: str | None = Field(default=None, description="whose training range (default: the model's configuration)")
+    limits: dict[str, tuple[float, float]] = Field(default_factory=lambda: dict(THESIS_LIMITS))
+
+
+class SweepSpec(Section):
+    name: str = Field(default="default", description="how the report names the sweep (e.g. 'shortened')")
+    horizons: list[float] = Field(default_factory=lambda: [30.0, 50.0, 120.0, 300.0, 600.0, 1800.0])
+    interval_factors: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0], description="N = factor * T / s")
+    max_intervals: int = Field(default=1800, ge=1)
+    cases: list[str] | None = Field(default=None, description="default: every case of [cases]")
+    budget_s: float = Field(default=900.0, gt=0, description="wall time for all solves; runs beyond it are skipped")
+    plots: list[tuple[float, int]] = Field(default_factory=lambda: [(30.0, 60), (300.0, 300), (1800.0, 1800)])
+    act_min_horizon_s: float = Field(default=120.0, description="'inputs act' is asked of runs with T >= this")
+
+    @field_validator("horizons", "interval_factors")
+    @classmethod
+    def _positive(cls, v):
+        if not v or any(not x > 0 for x in v):
+            raise ValueError("must be a non-empty list of positive numbers")
+        return v
+
+
+class ReplaySpec(Section):
+    enabled: bool = True
+    horizon: float = Field(default=1800.0, gt=0)
+    intervals: int = Field(default=1800, ge=1)
+    full_box: bool = Field(default=True, description="also under the plant's full box")
+
+
+class SolverSpec(Section):
+    ipopt: dict[str, Any] = Field(default_factory=dict, description="IPOPT options over tmscal.control.ocp.IPOPT_DEFAULTS")
+    compile: bool = Field(default=True, description="compile the per-interval functions to C (cached)")
+    scale: bool = True
+
+
+@register("ocp", "assess-ocp")
+class OCPRecipe(Recipe):
+    model: ModelRef
+    plant: PlantSpec = Field(default_factory=PlantSpec)
+    cases: CasesSpec = Field(default_factory=CasesSpec)
+    cost: CostSpec = Field(default_factory=CostSpec)
+    bounds: BoundsSpec = Field(default_factory=BoundsSpec)
+    sweep: SweepSpec = Field(default_factory=SweepSpec)
+    replay: ReplaySpec = Field(default_factory=ReplaySpec)
+    solver: SolverSpec = Field(default_factory=SolverSpec)
+
+
+# --- cases ---------------------------------------------------------------------------------
+@dataclass
+class Case:
+    """A dataset case's start: initial values by channel, and the disturbances from there on."""
+
+    name: str
+    index: int
+    label: str
+    attrs: dict
+    values: dict  # channel -> value at the start
+    u0: dict  # input -> command at the start
+    t: np.ndarray  # (n,) from 0
+    d: dict  # disturbance -> (n,)
+
+    def x0(self, model: Model) -> np.ndarray:
+        """The model's initial state: dataset channels by name, each actuator state at its first command."""
+        act = actuator_states(model)
+        x = []
+        for k, n in enumerate(model.state_names):
+            if k in act:
+                x.append(self.u0[model.input_names[act[k]]])
+            elif n in self.values:
+                x.append(self.values[n])
+            else:
+                raise ConfigError(f"case {self.name!r}: model {model.name!r} has state {n!r}, which the dataset lacks "
+                                  "and which is no actuator state")
+        return np.array(x, dtype=float)
+
+    def inputs(self, model: Model) -> np.ndarray:
+        return np.array([self.u0[n] for n in model.input_names], dtype=float)
+
+    def disturbances(self, model: Model, dt: float, n: int) -> np.ndarray:
+        """``(n, n_d)`` disturbances held over intervals of ``dt``: the sample at each interval's start."""
+        missing = [k for k in model.disturbance_names if k not in self.d]
+        if missing:
+            raise ConfigError(f"case {self.name!r}: the dataset has no disturbance {missing} model {model.name!r} needs")
+        step = float(self.t[1] - self.t[0])
+        idx = np.floor(np.arange(n) * dt / step + 1e-9).astype(int)
+        if idx[-1] >= len(self.t):
+            raise ConfigError(f"case {self.name!r}: {len(self.t) * step:g} s of data from the start, the horizon needs {n * dt:g} s")
+        return np.column_stack([self.d[k][idx] for k in model.disturbance_names]) if model.nd else np.zeros((n, 0))
+
+
+def pick_cases(ds, spec: CasesSpec, configuration: str | None) -> list[Case]:
+    """The cases of ``spec.select`` in ``ds``, each from ``spec.start_s``."""
+    out = []
+    conf = spec.configuration or configuration
+    for name, want in spec.select.items():
+        want = dict(want)
+        if "case" in want:
+            idx = int(want.pop("case"))
+            if not 0 <= idx < ds.n_cases:
+                raise ConfigError(f"cases.select.{name}: case {idx} is not in dataset {ds.name!r} (0..{ds.n_cases - 1})")
+            cands = [idx]
+        else:
+            if conf is not None and any("configuration" in a for a in ds.cases):
+                want.setdefault("configuration", conf)
+            cands = [i for i, a in enumerate(ds.cases) if all(str(a.get(k)) == str(v) for k, v in want.items())]
+        if not cands:
+            raise ConfigError(f"cases.select.{name}: no case of dataset {ds.name!r} has {want}")
+        i = cands[0]
+        sl = ds.case_slices()[i]
+        block = ds.table.iloc[sl]
+        t = block["t"].to_numpy(float)
+        k0 = int(np.searchsorted(t, t[0] + spec.start_s - 1e-9))
+        block, t = block.iloc[k0:], t[k0:] - t[k0]
+        values = {c: float(block[c].iloc[0]) for c in ds.channel_names}
+        u0 = {c: values[c] for c in ds.names_by_role("input")}
+        d = {c: block[c].to_numpy(float) for c in ds.names_by_role("disturbance")}
+        out.append(Case(name, i, str(ds.cases[i].get("label", f"case{i}")), dict(ds.cases[i]), values, u0, t, d))
+    return out
+
+
+# --- solve jobs (module level: they run in worker processes) ----------------------------------
+@dataclass
+class SolveJob:
+    """One OCP solve of the sweep or the replay."""
+
+    key: str
+    role: str  # "sweep" | "model" | "oracle"
+    case: str
+    box: str  # "trusted" | "plant"
+    model: Model
+    T: float
+    N: int
+    x0: np.ndarray
+    d: np.ndarray
+    r: np.ndarray
+    u_prev: np.ndarray
+    bounds: Bounds
+    cost: Cost
+    substep_points: list
+    options: dict
+    compile: bool
+    scale: bool
+    deadline: float = math.inf
+
+
+@dataclass
+class SolveOutcome:
+    key: str
+    status: str
+    skipped: bool = False
+    iterations: int = 0
+    solve_s: float = 0.0
+    build_s: float = 0.0
+    objective: float | None = None
+    cost_terms: dict = field(default_factory=dict)
+    substeps: int | None = None
+    substeps_reason: str = ""
+    relaxed: list = field(default_factory=list)
+    message: str = ""
+    t: np.ndarray | None = None
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    y: np.ndarray | None = None
+    describe: dict = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def run_job(job: SolveJob) -> SolveOutcome:
+    """Build and solve one OCP; a job that starts after its deadline is skipped, and IPOPT gets the
+    time left (its ``max_wall_time``)."""
+    left = job.deadline - time.time()
+    if left <= 0:
+        return SolveOutcome(job.key, "skipped", skipped=True, message="the wall-time budget was spent before it started")
+    ocp = OCP(job.model, horizon=job.T, intervals=job.N, cost=job.cost, bounds=job.bounds, substep_points=job.substep_points,
+              scale=job.scale, options={**job.options, "max_wall_time": max(1.0, left)}, jit=job.compile)
+    res = ocp.solve(job.x0, job.d, job.r, job.u_prev, guess_inputs=job.u_prev)
+    return SolveOutcome(
+        job.key, res.status, iterations=res.iterations, solve_s=res.wall_s, build_s=ocp.build_s,
+        objective=res.objective if np.isfinite(res.objective) else None, cost_terms=res.cost_terms, substeps=ocp.M,
+        substeps_reason=ocp.substep_choice.reason, relaxed=res.relaxed, message=res.message,
+        t=res.t, x=res.x, u=res.u, y=res.y, describe=ocp.describe())
+
+
+# --- the assessment --------------------------------------------------------------------------
+@dataclass
+class Setup:
+    """What the solves share, for one model (the identified one, or the plant as oracle)."""
+
+    model: Model
+    boxes: dict  # "trusted" / "plant" -> name -> (lo, hi)
+    bounds: dict  # "trusted" / "plant" -> Bounds
+    narrowed: list  # report lines: what the trusted range changed
+
+
+def _setup(model: Model, limits: dict, plant: Model, trusted_box, margin: float) -> Setup:
+    full = full_box(model, limits, plant)
+    trusted, narrowed = ocp_box(model, full, trusted_box, margin)
+    return Setup(model, {"trusted": trusted, "plant": full},
+                 {"trusted": Bounds.from_names(model, trusted), "plant": Bounds.from_names(model, full)}, narrowed)
+
+
+@dataclass
+class Assessment:
+    recipe: OCPRecipe
+    resolved: ResolvedModel
+    dataset: Any
+    plant: Model
+    plant_params_from: str
+    cases: list
+    model_setup: Setup
+    plant_setup: Setup
+    cost: Cost
+    reference: dict
+    outcomes: dict  # key -> SolveOutcome
+    jobs: list  # SolveJob (arrays dropped)
+    checks: dict  # (case, box) -> InputBoxCheck
+    constant: dict  # case -> {"t", "x", "y"} constant-input model simulation over the longest horizon
+    replay: dict = field(default_factory=dict)
+    compile_s: float = 0.0
+    compile_note: str = ""
+    trusted_note: str = ""
+    budget_spent_s: float = 0.0
+
+
+def _plant(recipe: OCPRecipe, ds) -> tuple[Model, str]:
+    from tmscal.plants.registry import plant_model
+
+    if recipe.plant.params is not None:
+        return plant_model(recipe.plant.name, recipe.plant.params), "the recipe's [plant] params"
+    prov = ds.provenance.get("plant_params")
+    if prov and recipe.plant.name == "bev":
+        return plant_model("bev", {k: float(v["value"]) for k, v in prov.items()}), \
+            f"the true parameters of the plant that made dataset {ds.name!r} (its provenance)"
+    return plant_model(recipe.plant.name, None), f"the nominal {recipe.plant.name!r} plant"
+
+
+def _sweep_keys(spec: SweepSpec, cases: list[str]) -> list[tuple[float, int, str]]:
+    out = []
+    for T in spec.horizons:
+        Ns = sorted({max(1, int(round(f * T))) for f in spec.interval_factors if round(f * T) <= spec.max_intervals})
+        for N in Ns:
+            for c in cases:
+                out.append((float(T), N, c))
+    return out
+
+
+def run_key(T: float, N: int, case: str) -> str:
+    return f"{T:g}_{N}_{case}"
+
+
+def assess(recipe: OCPRecipe, ctx) -> Assessment:
+    """Resolve the model, set up the cases and boxes, run the sweep and the replay solves."""
+    resolved = resolve_model(recipe.model, out_root=ctx.out_root, store=ctx.store)
+    model = resolved.model
+    ds_name = recipe.dataset or resolved.dataset
+    if ds_name is None:
+        raise ConfigError(f"{recipe.path}: no dataset to take the cases from: set `dataset` (the model's run names none)")
+    ds = S.load(ds_name, ctx.store)
+    plant, params_from = _plant(recipe, ds)
+    configuration = recipe.bounds.configuration or resolved.configuration
+    cases = pick_cases(ds, recipe.cases, recipe.cases.configuration or resolved.configuration)
+    names = recipe.sweep.cases or [c.name for c in cases]
+    unknown = [n for n in names if n not in [c.name for c in cases]]
+    if unknown:
+        raise ConfigError(f"sweep.cases {unknown} are not in cases.select ({', '.join(c.name for c in cases)})")
+
+    trusted_box, trusted_note = None, ""
+    tr = resolved.trusted
+    if tr is not None:
+        if configuration is not None and configuration != tr.configuration:
+            if configuration not in tr.by_configuration:
+                raise ConfigError(f"bounds.configuration {configuration!r}: the model's training data has "
+                                  f"{', '.join(tr.by_configuration)}")
+            trusted_box = tr.by_configuration[configuration]
+            trusted_note = f"training range of configuration {configuration!r} ({tr.how})"
+        else:
+            trusted_box = tr.box
+            trusted_note = (f"training range of {'configuration ' + repr(tr.configuration) if tr.configuration else 'every training case'}: "
+                            f"{len(tr.cases)} cases, {tr.how}")
+    else:
+        why = "; ".join(resolved.notes) or "no training data is known"
+        trusted_note = f"no trusted range ({why}): the trusted box is the plant's limits"
+        if recipe.bounds.mode == "trusted" and resolved.source != "plant":
+            ctx.warn("no_trusted_range", f"the model's training range is unknown ({why}); its OCPs are bounded by the "
+                     "plant's limits only, where an optimiser may exploit model error")
+    limits = dict(recipe.bounds.limits)
+    ms = _setup(model, limits, plant, trusted_box, recipe.bounds.margin)
+    ps = _setup(plant, limits, plant, trusted_box, recipe.bounds.margin)
+
+    missing = [n for n in recipe.cost.track if n not in recipe.cost.reference]
+    if missing:
+        raise ConfigError(f"cost.reference has no value for tracked outputs {missing}")
+    for m in (model, plant):
+        bad = [n for n in recipe.cost.track if n not in m.output_names]
+        if bad:
+            raise ConfigError(f"cost.track: {bad} are not outputs of {m.name!r} ({', '.join(m.output_names)})")
+    scale = {n: hi - lo for n, (lo, hi) in ms.boxes["plant"].items() if n in model.input_names}
+    cost = Cost(track=dict(recipe.cost.track), effort=dict(recipe.cost.effort), effort_exponent=recipe.cost.effort_exponent,
+                moves=dict(recipe.cost.moves), scale=scale)
+    reference = {n: recipe.cost.reference[n] for n in recipe.cost.track}
+    r_vec = np.array(list(reference.values()))
+
+    # the model over the input box, and with its inputs held (the baseline the OCP must beat)
+    T_long = max([*recipe.sweep.horizons, recipe.replay.horizon if recipe.replay.enabled else 0.0])
+    checks, constant = {}, {}
+    for case in cases:
+        t = np.arange(int(round(T_long)) + 1, dtype=float)
+        d = case.disturbances(model, 1.0, len(t))
+        x0 = case.x0(model)
+        for box in ("trusted", "plant"):
+            b = ms.bounds[box]
+            checks[(case.name, box)] = check_input_box(model, x0, t, d, b.u_lo, b.u_hi, plant=plant,
+                                                       plant_x0=case.x0(plant))
+        u0 = case.inputs(model)
+        sim = simulate(model, t, x0, np.repeat(u0[None, :], len(t), 0), d)
+        constant[case.name] = {"t": sim.t, "x": sim.x, "y": sim.y, "status": sim.status}
+
+    # compile once here (cached), so the workers only load
+    compile_s, compile_note = _warm_compile(recipe, ms, ps, cost, cases, model, plant)
+
+    jobs = _jobs(recipe, ms, ps, cost, cases, names, r_vec)
+    t0 = time.time()
+    deadline = t0 + recipe.sweep.budget_s
+    for j in jobs:
+        j.deadline = deadline
+    outcomes = ctx.executor.map(run_job, jobs, ctx.progress, "OCP solves") if ctx.executor is not None else [run_job(j) for j in jobs]
+    spent = time.time() - t0
+    for j in jobs:  # keep the results, not the arrays, of the jobs
+        j.d = j.r = None
+    out = Assessment(recipe, resolved, ds, plant, params_from, cases, ms, ps, cost, reference,
+                     {o.key: o for o in outcomes}, jobs, checks, constant, compile_s=compile_s, compile_note=compile_note,
+                     trusted_note=trusted_note, budget_spent_s=spent)
+    if recipe.replay.enabled:
+        out.replay = _replays(out)
+    return out
+
+
+def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: list[str], r_vec) -> list[SolveJob]:
+    by_name = {c.name: c for c in cases}
+    opts = dict(recipe.solver.ipopt)
+    jobs = []
+
+    def job(key, role, case, box, setup: Setup, T, N):
+        m = setup.model
+        x0, u0 = case.x0(m), case.inputs(m)
+        d = case.disturbances(m, T / N, N)
+        b = setup.bounds[box]
+        return SolveJob(key, role, case.name, box, m, T, N, x0, d, np.repeat(r_vec[None, :], N, 0), u0, b, cost,
+                        operating_points(m, x0, d[0], b), opts, recipe.solver.compile, recipe.solver.scale)
+
+    mode = recipe.bounds.mode
+    for T, N, c in _sweep_keys(recipe.sweep, names):
+        jobs.append(job(run_key(T, N, c), "sweep", by_name[c], mode, ms, T, N))
+    if recipe.replay.enabled:
+        T, N = recipe.replay.horizon, recipe.replay.intervals
+        boxes = ["trusted", "plant"] if recipe.replay.full_box else [mode]
+        have = {j.key for j in jobs}
+        for c in names:
+            for box in boxes:
+                if box != mode or run_key(T, N, c) not in have:
+                    jobs.append(job(f"model:{box}:{c}", "model", by_name[c], box, ms, T, N))
+                jobs.append(job(f"oracle:{box}:{c}", "oracle", by_name[c], box, ps, T, N))
+    return jobs
+
+
+def _warm_compile(recipe, ms: Setup, ps: Setup, cost: Cost, cases, model, plant) -> tuple[float, str]:
+    """Build one small OCP per model and sub-step count with compilation on, so the compiled
+    per-interval functions are in the cache before the solves start."""
+    if not recipe.solver.compile:
+        return 0.0, "the per-interval functions run in CasADi's virtual machine (solver.compile = false)"
+    t0 = time.time()
+    dts = set()
+    for T, N, _ in _sweep_keys(recipe.sweep, [cases[0].name]):
+        dts.add(T / N)
+    if recipe.replay.enabled:
+        dts.add(recipe.replay.horizon / recipe.replay.intervals)
+    notes, seen = [], set()
+    for setup in (ms, ps):
+        m = setup.model
+        x0 = cases[0].x0(m)
+        for box in ("trusted", "plant"):
+            b = setup.bounds[box]
+            for dt in sorted(dts):
+                d = cases[0].disturbances(m, dt, 1)
+                ocp = OCP(m, horizon=dt, intervals=1, cost=cost, bounds=b, substep_points=operating_points(m, x0, d[0], b),
+                          scale=recipe.solver.scale, jit=True)
+                rep = ocp.compile_report
+                key = (m.name, ocp.M, tuple(ocp.yc_idx))
+                if key not in seen:
+                    seen.add(key)
+                    notes.append(f"{m.name} (M = {ocp.M}): {rep.reason}")
+    return time.time() - t0, "; ".join(notes)
+
+
+# --- the replay on the plant -------------------------------------------------------------------
+def _replays(a: Assessment) -> dict:
+    """Per box and case: the model's optimum replayed open loop on the plant, against the oracle."""
+    rec = a.recipe.replay
+    T, N = rec.horizon, rec.intervals
+    boxes = ["trusted", "plant"] if rec.full_box else [a.recipe.bounds.mode]
+    out = {}
+    for box in boxes:
+        out[box] = {}
+        for case in a.cases:
+            key = run_key(T, N, case.name) if box == a.recipe.bounds.mode and run_key(T, N, case.name) in a.outcomes \
+                else f"model:{box}:{case.name}"
+            mo, oo = a.outcomes.get(key), a.outcomes.get(f"oracle:{box}:{case.name}")
+            if mo is None or oo is None:
+                continue
+            out[box][case.name] = _replay_one(a, case, mo, oo, T, N)
+    return out
+
+
+def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T: float, N: int) -> dict:
+    plant, model, cost = a.plant, a.model_setup.model, a.cost
+    dt = T / N
+    t = np.arange(N + 1) * dt
+    d = case.disturbances(plant, dt, N + 1)
+    u_prev = case.inputs(plant)
+    r = np.repeat(np.array(list(a.reference.values()))[None, :], N, 0)
+    idx = [plant.output_names.index(n) for n in cost.track]
+    full = a.plant_setup.bounds["plant"]
+    s = cost.input_scale(plant, full.u_lo, full.u_hi)
+    row = {"model_status": mo.status, "oracle_status": oo.status, "model_key": mo.key, "oracle_key": oo.key}
+
+    def on_plant(U):
+        sim = simulate(plant, t, case.x0(plant), np.vstack([U, U[-1:]]), d)
+        if sim.status != "ok":
+            return sim, None
+        return sim, evaluate_cost(cost, plant, dt, sim.y[1:, idx], U, r, u_prev, s)
+
+    const_sim, const_cost = on_plant(np.repeat(u_prev[None, :], N, 0))
+    row["constant_inputs_cost"] = const_cost["total"] if const_cost else None
+    row["T_bat_end_constant_inputs_plant"] = float(const_sim.y[-1, idx[0]]) if const_cost else None
+    row["oracle_cost"] = oo.objective if oo.success else None
+    row["T_bat_end_oracle"] = float(oo.y[-1, idx[0]]) if oo.success else None
+    if not mo.success:
+        row.update(replay_cost=None, ratio=None, note=f"the model's OCP did not solve ({mo.status})")
+        return row
+    sim, c = on_plant(mo.u)
+    if c is None:
+        row.update(replay_cost=None, ratio=None, note=f"the plant left its bounds under the model's optimum: {sim.message}")
+        return row
+    row["replay_cost"] = c["total"]
+    row["T_bat_end_replay"] = float(sim.y[-1, idx[0]])
+    row["T_bat_end_model"] = float(mo.y[-1, model.output_names.index(list(cost.track)[0])])
+    row["ratio"] = c["total"] / oo.objective if oo.success and oo.objective else None
+    row["constant_ratio"] = const_cost["total"] / oo.objective if const_cost and oo.success and oo.objective else None
+    # where replay and model part: the temperatures both have
+    shared = [n for n in model.state_names if n in plant.output_names and n in model.output_names]
+    gap = np.abs(mo.y[:, [model.output_names.index(n) for n in shared]] - sim.y[:, [plant.output_names.index(n) for n in shared]])
+    i, j = np.unravel_index(int(np.argmax(gap)), gap.shape)
+    row.update(max_gap_K=float(gap[i, j]), gap_channel=shared[j], gap_t=float(t[i]),
+               gap_T_bat_K=float(np.max(gap[:, shared.index(list(cost.track)[0])])) if list(cost.track)[0] in shared else None)
+    row["_arrays"] = {"t": t, "plant_y": sim.y, "plant_names": plant.output_names}
+    return row
+
+
+# --- metrics ---------------------------------------------------------------------------------
+def input_std_frac(u: np.ndarray, scale: np.ndarray) -> float:
+    """The largest input standard deviation over the horizon as a share of its range."""
+    return float(np.max(np.std(u, axis=0) / scale)) if u is not None and len(u) else 0.0
+
+
+def metrics(a: Assessment) -> dict:
+    model, cost = a.model_setup.model, a.cost
+    track0 = list(cost.track)[0]
+    yi = model.output_names.index(track0)
+    ref = a.reference[track0]
+    scale = np.array([cost.scale.get(n, 1.0) for n in model.input_names])
+    runs, counts = {}, {}
+    sweep = [j for j in a.jobs if j.role == "sweep"]
+    n_solved = n_acc = n_skip = 0
+    act_ok, nearer_ok = [], []
+    for j in sweep:
+        o = a.outcomes[j.key]
+        counts[o.status] = counts.get(o.status, 0) + 1
+        n_solved += o.status == "Solve_Succeeded"
+        n_acc += o.status == "Solved_To_Acceptable_Level"
+        n_skip += o.skipped
+        const = a.constant[j.case]
+        k_end = min(int(round(j.T)), len(const["t"]) - 1)
+        entry = {"status": o.status, "iterations": o.iterations if not o.skipped else None,
+                 "solve_s": o.solve_s if not o.skipped else None, "objective": o.objective,
+                 "input_std_frac": input_std_frac(o.u, scale) if o.success else None,
+                 "T_bat_end": float(o.y[-1, yi]) if o.success else None,
+                 "T_bat_end_constant_inputs": float(const["y"][k_end, yi]) if k_end < len(const["y"]) else None,
+                 "substeps": o.substeps, "build_s": o.build_s if not o.skipped else None}
+        runs[run_key(j.T, j.N, j.case)] = entry
+        if o.success and j.T >= a.recipe.sweep.act_min_horizon_s:
+            act_ok.append(entry["input_std_frac"] >= 0.05)
+            if entry["T_bat_end_constant_inputs"] is not None:
+                nearer_ok.append(abs(entry["T_bat_end"] - ref) < abs(entry["T_bat_end_constant_inputs"] - ref))
+    n = max(1, len(sweep))
+    out = {"runs": runs, "n_runs": len(sweep), "solved_fraction": n_solved / n, "acceptable_fraction": n_acc / n,
+           "skipped": n_skip, "status_counts": counts,
+           "inputs_act_fraction": float(np.mean(act_ok)) if act_ok else None,
+           "nearer_than_constant_fraction": float(np.mean(nearer_ok)) if nearer_ok else None,
+           "budget_s": a.recipe.sweep.budget_s, "solves_wall_s": a.budget_spent_s, "compile_s": a.compile_s,
+           "substeps": sorted({o.substeps for o in a.outcomes.values() if o.substeps}),
+           "model": {"name": model.name, **{k: v for k, v in a.resolved.provenance.items() if k != "command_line"}},
+           "bounds": {"mode": a.recipe.bounds.mode, "margin": a.recipe.bounds.margin,
+                      "trusted": {k: list(v) for k, v in a.model_setup.boxes["trusted"].items()},
+                      "plant": {k: list(v) for k, v in a.model_setup.boxes["plant"].items()}},
+           "input_box_check": {f"{c}.{b}": {"n_diverged": ch.n_diverged, "n_corners": len(ch.corners),
+                                            "worst_gap_K": ch.worst_gap.max_gap_to_plant if ch.worst_gap else None,
+                                            "worst_gap_channel": ch.worst_gap.gap_channel if ch.worst_gap else None}
+                               for (c, b), ch in a.checks.items()}}
+    if a.replay:
+        out["replay"] = {box: {c: {k: v for k, v in row.items() if not k.startswith("_")} for c, row in rows.items()}
+                         for box, rows in a.replay.items()}
+    return out
+
+
+def warnings_of(a: Assessment, m: dict, ctx) -> None:
+    """Failures, skips and fallbacks as run warnings (degrading when they change what the user gets)."""
+    runs = m["runs"]
+    failed = [f"{k} ({v['status']})" for k, v in runs.items() if v["status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "skipped")]
+    skipped = [k for k, v in runs.items() if v["status"] == "skipped"]
+    acceptable = [k for k, v in runs.items() if v["status"] == "Solved_To_Acceptable_Level"]
+    if failed:
+        ctx.warn("ocp_failed", f"{len(failed)} of {m['n_runs']} OCP runs did not solve: {', '.join(failed)}")
+    if skipped:
+        ctx.warn("ocp_skipped", f"{len(skipped)} of {m['n_runs']} OCP runs were skipped: the wall-time budget of "
+                 f"{a.recipe.sweep.budget_s:g} s was spent ({', '.join(skipped)})")
+    if acceptable:
+        ctx.warn("ocp_acceptable", f"{len(acceptable)} runs stopped at IPOPT's acceptable level, not its tolerance: "
+                 f"{', '.join(acceptable)}", degrades=False)
+    extra = [o for o in a.outcomes.values() if not o.key[0].isdigit() and not o.success]
+    if extra:
+        ctx.warn("replay_solve_failed", "replay solves that did not solve: "
+                 + ", ".join(f"{o.key} ({o.status})" for o in extra))
+    for box, rows in (a.replay or {}).items():
+        for c, row in rows.items():
+            if row.get("ratio") is None and row.get("note"):
+                ctx.warn("replay_failed", f"replay {box} box, {c} case: {row['note']}")
+    for (c, b), ch in a.checks.items():
+        if ch.n_diverged:
+            ctx.warn("model_diverges_in_input_box", f"the model diverges at {ch.n_diverged} of {len(ch.corners)} corners of "
+                     f"the {b} input box ({c} case): {ch.outside[0]}", degrades=False)
+    if a.recipe.solver.compile and "virtual machine" in a.compile_note:
+        ctx.warn("not_compiled", a.compile_note, degrades=False)
+
+
+@runner("ocp")
+def run_ocp(recipe: OCPRecipe, ctx):
+    from tmscal.ocp_report import document
+
+    a = assess(recipe, ctx)
+    m = metrics(a)
+    warnings_of(a, m, ctx)
+    return m, document(a, m), {"name": a.dataset.name, "sha256": a.dataset.content_sha256()}
