@@ -24,13 +24,14 @@ from tmscal.identify import evaluate as E
 from tmscal.identify import structure as S
 from tmscal.identify.input_lags import apply_lags, choose_lags
 from tmscal.identify.pieces import Piece, cut, preprocess, resolve_roles, whole_cases
-from tmscal.identify.refine import Case, refine
+from tmscal.identify.estimate import Case
+from tmscal.identify.refine import refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.identify.sparse_fit import FitSetup, build_library, canonical_units, fit_models, is_flow, is_temperature, rescales_for
 from tmscal.parallel import Executor
 from tmscal.progress import of
-from tmscal.recipes import runner, set_dotted
+from tmscal.recipes import runner, set_dotted, validate
 
 
 REFINE_MAX_CASES = 60
@@ -445,10 +446,7 @@ def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=
     data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance"})
     for key, value in variant.set.items():
         set_dotted(data, key, value, f"[[compare]] {variant.name}: {key}")
-    try:
-        vr = SindyRecipe.model_validate({**data, "compare": [], "evaluate": {"datasets": []}})
-    except Exception as exc:
-        raise ConfigError(f"[[compare]] {variant.name!r}: {exc}") from None
+    vr = validate(SindyRecipe, {**data, "compare": [], "evaluate": {"datasets": []}}, f"[[compare]] {variant.name!r}")
     vr.name = f"{recipe.name}:{variant.name}"
     res = identify(vr, executor, progress, compare=False, store_dir=store_dir)
     row = {"name": variant.name, "set": variant.set}
