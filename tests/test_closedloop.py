@@ -29,12 +29,13 @@ class Proportional(Controller):
         self.fail_at = fail_at
         self.raise_at = raise_at
 
-    def reset(self, model, dt, u0):
-        super().reset(model, dt, u0)
+    def reset(self, model, dt, u0, signals):
+        super().reset(model, dt, u0, signals)
         self.k_ = 0
 
-    def step(self, t, y, d, r):
+    def step(self, obs):
         k, self.k_ = self.k_, self.k_ + 1
+        r, y = obs.r, obs.y
         if k in self.raise_at:
             raise RuntimeError("solver crashed")
         ok = k not in self.fail_at

@@ -1,11 +1,16 @@
 """One closed loop for every plant × controller × cycle.
 
 Each sample ``k``: the plant's outputs are measured (with seeded noise), the controller maps
-measurement, measured disturbances and references to an input, the input is saturated to the
-plant's bounds and held while the plant is simulated to the next sample. A controller step
-that fails (status not a success, or an exception) is replaced by the controller's fallback,
-counted with its time, and the loop goes on. A plant that leaves its state bounds stops the
-loop with ``status="diverged"``.
+an :class:`~tmscal.control.base.Observation` (measurement, measured disturbances, references,
+and their preview over the controller's horizon) to an input, the input is saturated to the
+plant's bounds and held while the plant is simulated to the next sample, and the controller is
+told what was applied. A controller step that fails (status not a success, or an exception)
+is replaced by the controller's fallback, counted with its time, and the loop goes on. A plant
+that leaves its state bounds stops the loop with ``status="diverged"``.
+
+The plant is the "real system"; the controller gets its own prediction model (``model``),
+which may be an identified one with other states: the two meet only through the names of
+inputs, measured outputs and disturbances (:class:`~tmscal.control.base.LoopSignals`).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tmscal.control.base import Controller
+from tmscal.control.base import Controller, LoopSignals, Observation
 from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model
 from tmscal.models.simulate import choose_substeps, eigenvalues, step_function
@@ -50,6 +55,20 @@ class Cycle:
     def dt(self) -> float:
         return float(self.t[1] - self.t[0])
 
+    def preview(self, k: int, steps: int, ahead: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Disturbances and references a controller expects over ``steps`` samples from ``k``.
+
+        Returns
+        -------
+        d : ndarray, shape (steps, n_d)
+        r : ndarray, shape (steps, n_r)
+            With ``ahead`` the cycle's rows ``k … k+steps−1`` (the last row held past the end);
+            without, row ``k`` repeated: a controller that knows only the present assumes it lasts.
+        """
+        n = len(self.t)
+        rows = np.minimum(np.arange(k, k + steps), n - 1) if ahead else np.full(steps, k)
+        return self.d[rows], self.r[rows]
+
 
 @dataclass
 class ClosedLoopResult:
@@ -67,7 +86,9 @@ class ClosedLoopResult:
     d, r : ndarray
         Disturbances and references of the cycle at each sample.
     controller_s : ndarray, shape (n,)
-        Wall time of each controller step.
+        Wall time of each controller step (its solve, estimation and fallback together).
+    setup_s : float
+        Wall time of the controller's setup on the first sample (solver builds), not in ``controller_s``.
     results : list of SolveResult
         Each controller step's result.
     fallback : ndarray of bool, shape (n,)
@@ -90,6 +111,11 @@ class ClosedLoopResult:
     status: str = "ok"
     message: str = ""
     wall_s: float = 0.0
+    state_names: list = field(default_factory=list)
+    output_names: list = field(default_factory=list)
+    input_names: list = field(default_factory=list)
+    controller_info: dict = field(default_factory=dict)
+    setup_s: float = 0.0
 
 
 def run_closed_loop(
@@ -135,7 +161,9 @@ def run_closed_loop(
     noise = np.zeros(plant.ny) if noise_std is None else np.asarray(noise_std, dtype=float).reshape(plant.ny)
     substeps = choose_substeps(eigenvalues(plant, x, u_prev, cycle.d[0]), dt)
     advance = step_function(plant, dt, substeps)
-    controller.reset(model if model is not None else plant, dt, u_prev)
+    signals = LoopSignals.of_plant(plant, cycle.reference_names)
+    controller.reset(model if model is not None else plant, dt, u_prev, signals)
+    steps = max(1, int(controller.preview_steps))
 
     n = len(cycle.t)
     X = np.empty((n, plant.nx))
@@ -146,24 +174,31 @@ def run_closed_loop(
     results: list[SolveResult] = []
     tally = SolverTally()
     status, message, k_end = "ok", "", n
+    setup_s = 0.0
     with of(progress).task(f"closed loop {controller.name} on {cycle.name}", total=n) as advance_bar:
         for k in range(n):
             tk, dk, rk = float(cycle.t[k]), cycle.d[k], cycle.r[k]
             yk = plant.output(x, u_prev, dk) + noise * rng.standard_normal(plant.ny)
+            d_ahead, r_ahead = cycle.preview(k, steps, controller.preview)
+            obs = Observation(k, tk, yk, dk, rk, d_ahead, r_ahead, x.copy() if controller.needs_plant_state else None)
+            if k == 0:
+                s0 = time.perf_counter()
+                controller.start(obs)
+                setup_s = time.perf_counter() - s0
             c0 = time.perf_counter()
             try:
-                step = controller.step(tk, yk, dk, rk)
+                step = controller.step(obs)
                 res, uk = step.result, np.asarray(step.u, dtype=float).reshape(plant.nu)
                 if not np.all(np.isfinite(uk)):
                     res = SolveResult(False, "non_finite_input", res.iterations, res.wall_s, f"controller returned {uk}")
             except Exception as exc:  # a controller bug or solver crash must not stop the loop
                 res = SolveResult(False, f"exception:{type(exc).__name__}", 0, time.perf_counter() - c0, str(exc))
             if not res.success:
-                uk = np.asarray(controller.fallback(tk, yk, dk, rk), dtype=float).reshape(plant.nu)
+                uk = np.asarray(controller.fallback(obs), dtype=float).reshape(plant.nu)
                 fell_back[k] = True
-            ctrl_s[k] = time.perf_counter() - c0
             uk = np.clip(uk, u_lo, u_hi)
-            controller.applied(uk)
+            controller.applied(uk, obs)
+            ctrl_s[k] = time.perf_counter() - c0
             results.append(res)
             tally.add(res, tk)
             X[k], Y[k], Uu[k] = x, yk, uk
@@ -181,5 +216,6 @@ def run_closed_loop(
     return ClosedLoopResult(
         t=cycle.t[sl], x=X[sl], y=Y[sl], u=Uu[sl], d=cycle.d[sl], r=cycle.r[sl], controller_s=ctrl_s[sl],
         results=results, fallback=fell_back[sl], tally=tally, status=status, message=message,
-        wall_s=time.perf_counter() - t0_wall,
+        wall_s=time.perf_counter() - t0_wall, state_names=plant.state_names, output_names=plant.output_names,
+        input_names=plant.input_names, controller_info=controller.info(), setup_s=setup_s,
     )

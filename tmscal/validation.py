@@ -1,7 +1,8 @@
-"""``tmscal validate``: a controller closed-loop on a plant over a cycle, with its metrics.
+"""``tmscal validate``: controllers closed-loop on a plant over cycles, with their metrics.
 
-Recipe kinds here: ``pi`` (a PI with anti-windup). Later kinds (linear MPC, NMPC) reuse the
-plant, cycle and metric sections and the same loop.
+Recipe kinds here: ``pi`` (one PI with anti-windup over schedules: the demo) and
+``closed_loop`` (:mod:`tmscal.loop_recipe`: several controllers of any type × several
+conditions, plant and prediction models apart, one loop per pair spread over the run's executor).
 """
 
 from __future__ import annotations
@@ -172,3 +173,63 @@ def validate_pi(recipe: PIRecipe, progress: Progress | None = None) -> tuple[dic
 def run_pi(recipe: PIRecipe, ctx):
     metrics, doc, _ = validate_pi(recipe, ctx.progress)
     return metrics, doc, None
+
+
+# --- closed_loop: controllers × conditions ------------------------------------------------------
+@runner("closed_loop")
+def run_closed_loop_recipe(recipe, ctx):
+    """Every (controller, condition) loop of a ``closed_loop`` recipe through the run's executor.
+
+    Metrics under ``controllers.<name>.<condition>.*`` and ``comparison.<condition>.<name>.*``;
+    a loop that diverged, a failed step (its fallback acted) or a failed mode solve is a degrading
+    warning.
+    """
+    from tmscal.loop_recipe import LoopJob, build_plant, run_job
+    from tmscal.loop_report import document
+
+    data = recipe.model_dump(mode="json")
+    jobs = [LoopJob(data, recipe.name, c, cond, str(ctx.out_root), None if ctx.store is None else str(ctx.store))
+            for c in recipe.controllers for cond in recipe.conditions]
+    executor = ctx.executor
+    if executor is None:
+        from tmscal.parallel import Executor
+
+        executor = Executor()
+    results = executor.map(run_job, jobs, ctx.progress, description="closed loops")
+    outcomes = {(o.controller, o.condition): o for o in results}
+    metrics = {"controllers": {c: {cond: outcomes[(c, cond)].metrics for cond in recipe.conditions} for c in recipe.controllers}}
+    metrics["comparison"] = comparison(recipe, metrics["controllers"])
+    for o in results:
+        for code, message, degrades in o.warnings:
+            ctx.warn(code, message, degrades=degrades)
+    if ctx.artifacts is not None:
+        arrays = {}
+        for (c, cond), o in outcomes.items():
+            arrays[f"{c}__{cond}__t"] = o.t
+            for group, values in (("y", o.y_true), ("u", o.u), ("r", o.r), ("d", o.d)):
+                for n, v in values.items():
+                    arrays[f"{c}__{cond}__{group}__{n}"] = np.asarray(v, dtype=float)
+        np.savez_compressed(ctx.artifacts / "loops.npz", **arrays)
+    plant = build_plant(recipe.plant).model
+    return metrics, document(recipe, outcomes, metrics, plant.name), None
+
+
+def comparison(recipe, by_controller: dict) -> dict:
+    """Per condition and controller: ``cost_ratio_<c>`` (cost / c's cost) and ``<metric>_minus_<c>``
+    for every named metric, against each controller ``c`` of ``recipe.compare``."""
+    out = {}
+    for cond in recipe.conditions:
+        out[cond] = {}
+        for name in recipe.controllers:
+            m = by_controller[name][cond]
+            row = {}
+            for other in recipe.compare:
+                if other == name:
+                    continue
+                o = by_controller[other][cond]
+                row[f"cost_ratio_{other}"] = m["cost"] / o["cost"] if m["cost"] is not None and o["cost"] else None
+                for k in recipe.metrics:
+                    a, b = m.get(k), o.get(k)
+                    row[f"{k}_minus_{other}"] = a - b if a is not None and b is not None else None
+            out[cond][name] = row
+    return out

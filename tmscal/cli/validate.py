@@ -1,4 +1,4 @@
-"""``tmscal validate RECIPE.toml``: a controller closed-loop on a plant over a cycle."""
+"""``tmscal validate RECIPE.toml``: controllers closed-loop on a plant over cycles."""
 
 from __future__ import annotations
 
@@ -11,6 +11,8 @@ from tmscal.cli.main import app
 
 @app.command()
 def validate(recipe: Path = O.Recipe, dataset: str = O.Dataset, set_: list[str] = O.Set, out: Path = O.Out,
-             quiet: bool = O.Quiet) -> int:
-    """Validate a controller closed-loop on a plant over a cycle (recipe kinds: pi)."""
-    return run_recipe("validate", recipe, dataset=dataset, overrides=set_, out=out, quiet=quiet)
+             quiet: bool = O.Quiet, jobs: int = O.Jobs, scheduler: str = O.Scheduler, store: Path = O.Store) -> int:
+    """Validate controllers closed-loop on a plant over cycles (recipe kinds: pi, closed_loop); one loop
+    per controller and condition, spread over --jobs."""
+    return run_recipe("validate", recipe, dataset=dataset, overrides=set_, out=out, quiet=quiet, jobs=jobs,
+                      scheduler=scheduler, store=store)

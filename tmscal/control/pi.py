@@ -47,29 +47,29 @@ class PIController(Controller):
         self.u_ff = u_ff
         self.direction = direction
 
-    def reset(self, model, dt, u0):
-        super().reset(model, dt, u0)
+    def reset(self, model, dt, u0, signals):
+        super().reset(model, dt, u0, signals)
         if self.direction not in ("heating", "cooling"):
             raise ConfigError(f"PI direction {self.direction!r} is not 'heating' or 'cooling'")
         if self.ti <= 0:
             raise ConfigError(f"PI integral time ti = {self.ti} must be > 0")
         try:
-            self.y_index_ = model.output_names.index(self.output)
-            self.u_index_ = model.input_names.index(self.input)
+            self.y_index_ = signals.outputs.index(self.output)
+            self.u_index_ = signals.inputs.index(self.input)
+            self.r_index_ = signals.references.index(self.output)
         except ValueError:
             raise ConfigError(
-                f"PI controls output {self.output!r} with input {self.input!r}; the model has outputs "
-                f"{model.output_names} and inputs {model.input_names}"
+                f"PI controls output {self.output!r} with input {self.input!r}; the loop measures "
+                f"{signals.outputs}, sets {signals.inputs} and has references for {signals.references}"
             ) from None
-        lo, hi = model.bounds("inputs")
-        self.u_min_, self.u_max_ = lo[self.u_index_], hi[self.u_index_]
+        self.u_min_, self.u_max_ = signals.u_lower[self.u_index_], signals.u_upper[self.u_index_]
         self.sign_ = 1.0 if self.direction == "heating" else -1.0
         self.integral_ = float(u0[self.u_index_]) - self.u_ff
         self.tt_ = float(self.tt) if self.tt is not None else float(self.ti)
 
-    def step(self, t, y, d, r):
+    def step(self, obs):
         t0 = time.perf_counter()
-        e = self.sign_ * (float(r[0]) - float(y[self.y_index_]))
+        e = self.sign_ * (float(obs.r[self.r_index_]) - float(obs.y[self.y_index_]))
         u_raw = self.u_ff + self.kp * e + self.integral_
         u_sat = min(max(u_raw, self.u_min_), self.u_max_)
         self.integral_ += self.dt_ * (self.kp / self.ti * e + (u_sat - u_raw) / self.tt_)

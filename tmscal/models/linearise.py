@@ -94,3 +94,35 @@ def linearise(model: Model, x, u, d, p=None) -> LinearModel:
         C=shape(C, ny, nx), D=shape(D, ny, nu), Dd=shape(Dd, ny, nd),
         x0=x, u0=u, d0=d, y0=h.reshape(-1), f0=f.reshape(-1),
     )
+
+
+def equilibrium(model: Model, x, free, u, d, p=None, iterations: int = 20, tol: float = 1e-9) -> np.ndarray:
+    """``x`` with the states ``free`` moved to where their rates vanish, the others held (Newton on ``f``).
+
+    Used to start the states nobody measured or gave (an actuator lag ``τ·ż = u − z`` settles at
+    ``z = u``). Returns ``x`` unchanged when Newton's method fails (singular or non-finite).
+
+    Parameters
+    ----------
+    x : array_like, shape (n_x,)
+    free : array_like of int
+        Indices of the states to solve for.
+    u, d : array_like
+    """
+    x = np.asarray(x, dtype=float).reshape(-1)
+    free = np.asarray(free, dtype=int)
+    if free.size == 0:
+        return x.copy()
+    z = x.copy()
+    for _ in range(iterations):
+        lin = linearise(model, z, u, d, p)
+        f = lin.f0[free]
+        if np.max(np.abs(f), initial=0.0) < tol:
+            break
+        try:
+            z[free] += np.linalg.solve(lin.A[np.ix_(free, free)], -f)
+        except np.linalg.LinAlgError:
+            return x.copy()
+        if not np.all(np.isfinite(z)):
+            return x.copy()
+    return z

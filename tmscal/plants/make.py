@@ -264,6 +264,22 @@ def plant_params(seed: int, perturb: float) -> tuple[dict, dict]:
     return plant, vehicle
 
 
+def plant_draw(seed: int, perturb: float):
+    """:func:`plant_params` as a :class:`~tmscal.plants.registry.PlantDraw` (the vehicle in ``extras``)."""
+    from tmscal.plants.registry import PlantDraw
+
+    plant, vehicle = plant_params(seed, perturb)
+    return PlantDraw(plant, {"vehicle": vehicle})
+
+
+def cycle_loads(draw, ambient: float, *, cycle: str = CYCLE, duration_s: float | None = None, shift: int = 0,
+                aux_kW: float = 1.5) -> np.ndarray:
+    """The BEV's disturbances over a drive cycle for a closed loop: :func:`drive_disturbances` of a
+    :class:`~tmscal.plants.registry.PlantDraw` (the plant's parameters with recipe overrides, its vehicle)."""
+    return drive_disturbances(ambient, {**bev.nominal_params(), **draw.params}, draw.extras.get("vehicle") or nominal_vehicle(),
+                              aux_kW, cycle=cycle, shift=shift, duration_s=duration_s)
+
+
 def check_options(cases: int, perturb: float, ambients) -> tuple[float, ...]:
     """Validate the options of :func:`make_bev`; return the ambients (the default climates for None)."""
     if isinstance(cases, bool) or not isinstance(cases, (int, np.integer)) or cases < 1:

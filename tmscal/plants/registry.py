@@ -56,6 +56,51 @@ def plant_model(name: str, params: dict | None = None) -> Model:
     return _resolve(target)(params)
 
 
+# --- closed loops ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlantDraw:
+    """A plant's parameters as a dataset maker draws them for ``--seed S --perturb F``.
+
+    Attributes
+    ----------
+    params : dict
+        The plant model's parameters.
+    extras : dict
+        What else the maker draws with them (the BEV's vehicle parameters, which set its loads).
+    """
+
+    params: dict
+    extras: dict = field(default_factory=dict)
+
+
+PARAMETER_DRAWS = {"bev": "tmscal.plants.make:plant_draw"}
+"""Plants whose parameters can be drawn as their dataset maker draws them: ``fn(seed, perturb) -> PlantDraw``.
+A closed loop's ``[plant] seed/perturb`` then plays the very plant ``datasets make PLANT --seed --perturb`` simulated."""
+
+CYCLE_LOADS = {"bev": "tmscal.plants.make:cycle_loads"}
+"""Plants driven by a drive cycle: ``fn(draw, ambient, cycle=, duration_s=, shift=, aux_kW=) -> d (n_t, n_d)``,
+the plant's disturbances over the cycle, computed by the same code its dataset maker uses."""
+
+
+def plant_draw(name: str, seed: int = 0, perturb: float = 0.0) -> PlantDraw:
+    """The parameters of plant ``name`` for a seed and perturbation (nominal at ``perturb = 0``)."""
+    if name not in PARAMETER_DRAWS:
+        if perturb:
+            raise ConfigError(f"plant {name!r} has no parameter draw for perturb = {perturb} (plants that have one: "
+                              f"{', '.join(sorted(PARAMETER_DRAWS))}); give its parameters instead")
+        return PlantDraw({})
+    return _resolve(PARAMETER_DRAWS[name])(seed, perturb)
+
+
+def cycle_loads(name: str):
+    """The function giving plant ``name``'s disturbances over a drive cycle (see :data:`CYCLE_LOADS`)."""
+    try:
+        return _resolve(CYCLE_LOADS[name])
+    except KeyError:
+        raise ConfigError(f"plant {name!r} has no drive-cycle loads (plants that have: {', '.join(sorted(CYCLE_LOADS))}); "
+                          "give its disturbances as schedules (cycle kind = \"schedule\")") from None
+
+
 # --- dataset makers -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class MakerOption:

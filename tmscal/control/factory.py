@@ -1,0 +1,206 @@
+"""Controllers from recipe tables, keyed on ``type``.
+
+A closed-loop recipe's ``[controllers.NAME]`` table has ``type = "pi" | "thermostat" | "mpc" |
+"nmpc"`` and that type's settings; :func:`build_controller` makes the controller. A new type adds
+its spec class to :data:`SPECS` and its builder to :data:`BUILDERS`; the runner does not change.
+Model-based types get their prediction models as :class:`~tmscal.control.predictive.Mode` s
+(resolved from the ``[model]`` section by :mod:`tmscal.loop_recipe`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from tmscal.control.base import Controller
+from tmscal.control.objective import Objective
+from tmscal.recipes import Section
+
+
+class DerivedOutput(Section):
+    """A model output from a formula (:mod:`tmscal.models.derived`)."""
+
+    expr: str
+    unit: str = "1"
+
+
+class ModelSpec(Section):
+    """A controller's prediction model: ``[model]`` of :mod:`tmscal.models.reference`, plus what a
+    controller needs around it.
+
+    ``configuration`` may list several of a run's per-configuration models: each becomes a mode
+    of a predictive controller (:mod:`tmscal.control.predictive`). ``bounds = "trusted"`` bounds
+    each mode's inputs (hard) and states (soft) to its training data's box widened by ``margin``
+    (a share of the box's width) and intersected with the plant's input box; ``"full"`` uses the
+    plant's input box and no state bounds. ``u_bounds`` narrows inputs further.
+    """
+
+    run: str | None = None
+    artifact: str | None = None
+    plant: str | None = None
+    params: dict[str, float] = Field(default_factory=dict)
+    configuration: str | list[str] | None = None
+    commands: bool = True
+    derived: dict[str, DerivedOutput] = Field(default_factory=dict)
+    bounds: Literal["trusted", "full"] = "trusted"
+    margin: float = Field(default=0.1, ge=0)
+    u_bounds: dict[str, tuple[float, float]] = Field(default_factory=dict)
+
+
+class ControllerSpec(Section):
+    """What every controller table has."""
+
+    type: str
+    description: str = ""
+    preview: bool = True
+    model: ModelSpec | None = None
+
+
+class PISpec(ControllerSpec):
+    """PI with back-calculation anti-windup on one output and one input (:mod:`tmscal.control.pi`)."""
+
+    type: Literal["pi"]
+    output: str
+    input: str
+    kp: float
+    ti: float = Field(gt=0)
+    tt: float | None = Field(default=None, gt=0)
+    u_ff: float = 0.0
+    direction: Literal["heating", "cooling"] = "heating"
+
+
+class SwitchSpec(Section):
+    input: str
+    signal: str
+    on: float
+    off: float
+    on_value: float = 1.0
+    off_value: float = 0.0
+    why: str = ""
+
+
+class ThermostatSpec(ControllerSpec):
+    """Hysteresis switches and fixed values (:mod:`tmscal.control.thermostat`)."""
+
+    type: Literal["thermostat"]
+    switches: list[SwitchSpec] = Field(default_factory=list)
+    fixed: dict[str, float] = Field(default_factory=dict)
+
+
+class EstimatorSpec(Section):
+    process_std: dict[str, float] = Field(default_factory=dict)
+    measurement_std: dict[str, float] = Field(default_factory=dict)
+
+
+class PredictiveSpec(ControllerSpec):
+    """What MPC and NMPC share (:mod:`tmscal.control.predictive`)."""
+
+    estimator: Literal["measured", "ekf", "plant"] = "measured"
+    ekf: EstimatorSpec = Field(default_factory=EstimatorSpec)
+    switch_margin: float = Field(default=0.01, ge=0)
+    limits: dict[str, tuple[float | None, float | None]] = Field(default_factory=dict)
+    slack_weight: tuple[float, float] = (100.0, 1000.0)
+    move_weight: float | dict[str, float] = 1.0
+
+
+class ErrorSpec(Section):
+    """A tracked linear error of the MPC (:class:`~tmscal.control.mpc.LinearError`)."""
+
+    name: str
+    coefficients: dict[str, float]
+    reference: float | str = 0.0
+    gain: float = 1.0
+    weight: float = 1.0
+
+
+class MPCSpec(PredictiveSpec):
+    type: Literal["mpc"]
+    prediction_steps: int = Field(default=50, ge=1)
+    control_steps: int = Field(default=15, ge=1)
+    rate_limits: dict[str, float] = Field(default_factory=dict)
+    discretisation: Literal["zoh", "euler"] = "zoh"
+    relinearise_s: float = Field(default=0.0, ge=0)
+    qp_solver: Literal["daqp", "osqp", "qpoases"] = "daqp"
+    qp_settings: dict = Field(default_factory=dict)
+    errors: list[ErrorSpec] = Field(default_factory=list)
+    terminal_s: float = Field(default=0.0, ge=0)
+
+
+class NMPCSpec(PredictiveSpec):
+    type: Literal["nmpc"]
+    horizon_s: float = Field(default=120.0, gt=0)
+    intervals: int = Field(default=120, ge=1)
+    terminal_s: float = Field(default=0.0, ge=0)
+    substeps: int | None = Field(default=None, ge=1)
+    ipopt: dict = Field(default_factory=dict)
+    rti: bool = False
+    rti_iterations: int = Field(default=3, ge=1)
+    jit: bool | Literal["auto"] = "auto"
+
+
+SPECS = {"pi": PISpec, "thermostat": ThermostatSpec, "mpc": MPCSpec, "nmpc": NMPCSpec}
+"""Controller spec classes by ``type``."""
+
+
+def parse_spec(name: str, table: dict) -> ControllerSpec:
+    """The spec of ``[controllers.NAME]`` by its ``type`` (pydantic errors name the keys)."""
+    from tmscal.errors import ConfigError
+
+    kind = table.get("type")
+    if kind not in SPECS:
+        raise ConfigError(f"controllers.{name}: type {kind!r} is not one of {', '.join(SPECS)}")
+    return SPECS[kind].model_validate(table)
+
+
+def _pi(name, spec: PISpec, objective, modes):
+    from tmscal.control.pi import PIController
+
+    c = PIController(spec.output, spec.input, spec.kp, spec.ti, spec.tt, spec.u_ff, spec.direction)
+    c.name = name
+    return c
+
+
+def _thermostat(name, spec: ThermostatSpec, objective, modes):
+    from tmscal.control.thermostat import Switch, Thermostat
+
+    return Thermostat([Switch(**s.model_dump()) for s in spec.switches], spec.fixed, name=name)
+
+
+def _common(spec: PredictiveSpec) -> dict:
+    return dict(preview=spec.preview, estimator=spec.estimator, estimator_options=spec.ekf.model_dump(),
+                switch_margin=spec.switch_margin, name=None)
+
+
+def _mpc(name, spec: MPCSpec, objective, modes):
+    from tmscal.control.mpc import MPC, LinearError
+
+    c = MPC(objective, spec.prediction_steps, spec.control_steps, modes,
+            errors=[LinearError(**e.model_dump()) for e in spec.errors], move_weight=spec.move_weight,
+            rate_limits=spec.rate_limits, limits=spec.limits, slack_weight=spec.slack_weight,
+            discretisation=spec.discretisation, relinearise_s=spec.relinearise_s, qp_solver=spec.qp_solver,
+            qp_settings=spec.qp_settings, terminal_s=spec.terminal_s, **_common(spec))
+    c.name = name
+    return c
+
+
+def _nmpc(name, spec: NMPCSpec, objective, modes):
+    from tmscal.control.nmpc import NMPC
+
+    c = NMPC(objective, spec.horizon_s, spec.intervals, modes, move_weight=spec.move_weight, terminal_s=spec.terminal_s,
+             limits=spec.limits, slack_weight=spec.slack_weight, substeps=spec.substeps, ipopt=spec.ipopt, rti=spec.rti,
+             rti_iterations=spec.rti_iterations, jit=spec.jit, **_common(spec))
+    c.name = name
+    return c
+
+
+BUILDERS = {"pi": _pi, "thermostat": _thermostat, "mpc": _mpc, "nmpc": _nmpc}
+"""Controller builders by ``type``: ``fn(name, spec, objective, modes) -> Controller``."""
+
+MODEL_BASED = ("mpc", "nmpc")
+"""Types that predict with a model (and so need ``[model]``)."""
+
+
+def build_controller(name: str, spec: ControllerSpec, objective: Objective, modes=None) -> Controller:
+    """The controller of ``spec`` named ``name`` (its modes given for a model-based type)."""
+    return BUILDERS[spec.type](name, spec, objective, modes)
