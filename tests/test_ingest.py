@@ -22,6 +22,7 @@ from tmscal.paths import repo_root
 REAL = repo_root() / "data" / "real"
 HEATING = REAL / "daisy-99-001-heating-system.dat"
 EXCHANGER = REAL / "daisy-97-002-exchanger.dat"
+DRYER = REAL / "daisy-96-006-dryer.dat"
 
 
 @pytest.fixture
@@ -84,7 +85,8 @@ def test_daisy_exchanger(work, capsys):
 
 def test_shipped_datasets_match_their_sources():
     """The datasets shipped at the repo root are the ingest of the shipped recordings."""
-    for name, src, cmap in [("daisy-heating", HEATING, "daisy-heating.toml"), ("daisy-exchanger", EXCHANGER, "daisy-exchanger.toml")]:
+    for name, src, cmap in [("daisy-heating", HEATING, "daisy-heating.toml"), ("daisy-exchanger", EXCHANGER, "daisy-exchanger.toml"),
+                            ("daisy-dryer", DRYER, "daisy-dryer.toml")]:
         assert sources_match(name, [src], REAL / cmap, store=repo_root() / "datasets"), name
         shipped = store.load(name, repo_root() / "datasets")
         fresh = ingest_library([src], name=name, channel_map=REAL / cmap)
@@ -209,6 +211,25 @@ def test_time_in_minutes_is_converted_to_seconds(work, capsys):
     cli(work, capsys, src, "--dataset", "d")
     assert load(work).table["t"].tolist() == [0.0, 30.0, 60.0]
     assert load(work).dt == 30.0
+
+
+def test_jittered_sampling_is_resampled_with_a_note_and_irregular_sampling_is_kept(work, capsys):
+    rng = np.random.default_rng(3)
+    t = np.r_[0.0, np.cumsum(rng.uniform(0.99, 1.01, 300))]
+    rows = "\n".join(f"{a:.4f},{np.sin(a / 30):.5f}" for a in t)
+    src = write(work, "j.csv", "time [s],T [degC]\n" + rows + "\n")
+    code = run(["ingest", str(src), "--dataset", "d", "--store", str(work / "store"), "--out", str(work / "reports")])
+    err = capsys.readouterr().err
+    assert code == 0 and "resampled on a 1 s step" in err and "--resample STEP" in err
+    ds = load(work)
+    assert ds.dt == 1.0 and ds.table["t"].iloc[-1] <= t[-1]
+    assert "jitter" in ds.provenance["resampling"]["reason"]
+    np.testing.assert_allclose(ds.table["T"], np.sin(ds.table["t"] / 30), atol=2e-4)  # linear interpolation
+    # steps of 0.5 and 1.5 s are not jitter: kept as recorded (identify refuses them, naming --resample)
+    t2 = np.cumsum(np.r_[0.0, np.tile([0.5, 1.5], 50)])
+    src2 = write(work, "u.csv", "time [s],T [degC]\n" + "\n".join(f"{a},{a}" for a in t2) + "\n")
+    cli(work, capsys, src2, "--dataset", "u")
+    assert load(work, "u").dt is None and load(work, "u").provenance["resampling"] is None
 
 
 def test_parquet_source(work, capsys):

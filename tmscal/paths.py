@@ -9,11 +9,14 @@ STORE_ENV = "TMSCAL_STORE"
 
 
 def repo_root() -> Path:
-    """The directory holding the shipped ``recipes/`` and ``datasets/``.
+    """The directory holding the shipped ``recipes/``, ``datasets/`` and ``data/real/``.
 
-    For a source checkout or an editable install that is the package's parent directory.
+    For a source checkout or an editable install that is the package's parent directory; for
+    a wheel, the package's ``_shipped/`` folder (``setup.py`` copies them there).
     """
-    return Path(__file__).resolve().parent.parent
+    package = Path(__file__).resolve().parent
+    installed = package / "_shipped"
+    return installed if installed.is_dir() and not (package.parent / "recipes").is_dir() else package.parent
 
 
 def shipped_datasets() -> Path:

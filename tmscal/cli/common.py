@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 
 from rich.console import Console
@@ -40,9 +41,11 @@ def progress(quiet: bool) -> Progress | None:
 
 
 def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Path:
-    """Finish ``run`` with the HTML report and say where it is."""
+    """Finish ``run`` with the HTML report and say where it is (also with ``--quiet``, which
+    silences the progress bars and chatter; a run that ends in an error leaves its one error line
+    alone then)."""
     final = run.finish(status, message, render=render_run)
-    if not quiet:
+    if not quiet or status != "error":
         console.print(f"report: {final / 'index.html'}")
     return final
 
@@ -61,6 +64,22 @@ def recording(run: Run, quiet: bool = False):
         raise
 
 
+BLAS_THREADS_ENV = "TMSCAL_BLAS_THREADS"
+
+
+def blas_threads():
+    """BLAS on one thread per process while a recipe runs (``$TMSCAL_BLAS_THREADS`` to change it).
+
+    The solves are many small and tall-skinny ones (segment Jacobians, Gram matrices): with
+    OpenBLAS's threads on a 2-core machine that also runs other work, an SVD of a 9000 × 44
+    Jacobian took 1.17 s instead of 0.046 s on one thread, and ``--jobs`` already runs
+    processes in parallel.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=int(os.environ.get(BLAS_THREADS_ENV, "1")), user_api="blas")
+
+
 def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="reports", quiet=False, jobs=1,
                scheduler=None, store=None) -> int:
     """Load a recipe for ``command``, run its kind's runner in a run directory, check acceptance.
@@ -77,7 +96,7 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
     run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
     run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
-    with recording(run, quiet), Executor(jobs, scheduler) as executor:
+    with recording(run, quiet), Executor(jobs, scheduler) as executor, blas_threads():
         ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
         metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
         run.metrics, run.document, run.dataset = metrics, document, dataset_info

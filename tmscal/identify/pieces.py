@@ -13,7 +13,7 @@ import numpy as np
 
 from tmscal.data.dataset import Dataset
 from tmscal.errors import ConfigError, DataError
-from tmscal.identify.splits import SETS, split_cases, split_time
+from tmscal.identify.splits import SETS, split_cases, split_time, subset_cases
 from tmscal.signals.derivatives import METHOD_OPTIONS, differentiate
 from tmscal.signals.filters import moving_average
 
@@ -156,11 +156,15 @@ def cut(ds: Dataset, roles: Roles, split, seed: int) -> dict[str, list[Piece]]:
     """The dataset's pieces for train / validation / test (raw arrays only).
 
     ``split.by = "case"`` deals whole cases (:func:`split_cases`); ``"time"`` cuts every case
-    at the fractions of its length (:func:`split_time`).
+    at the fractions of its length (:func:`split_time`). With ``split.subset = N`` only N cases,
+    spread over the ``stratify`` groups (:func:`subset_cases`), are used.
     """
     check_uniform(ds)
     pieces: dict[str, list[Piece]] = {s: [] for s in SETS}
     case_ids, attrs, slices = ds.case_ids(), _attrs(ds), ds.case_slices()
+    if split.subset is not None:
+        keep = subset_cases(attrs, split.subset, split.stratify, seed)
+        case_ids, attrs, slices = [case_ids[i] for i in keep], [attrs[i] for i in keep], [slices[i] for i in keep]
     if split.by == "case":
         for s, idx in split_cases(attrs, split.fractions, split.stratify, seed).items():
             pieces[s] = [_piece(ds, roles, slices[i], _label(attrs[i], case_ids[i]), attrs[i]) for i in idx]

@@ -37,8 +37,8 @@ from tmscal.identify.refine import refine
 from tmscal.identify.sindy_model import SindyModel
 from tmscal.identify.sindy_recipe import SindyRecipe
 from tmscal.identify.sparse_fit import (
-    FitSetup, build_library, canonical_units, fit_models, physics_families, physics_replaces, relaxation_start,
-    rescales_for,
+    FitSetup, build_library, canonical_units, contraction_for, fit_models, fit_outputs, physics_families, physics_replaces,
+    relaxation_start, rescales_for,
 )
 from tmscal.identify.summary import baselines, set_summary, worst_of
 from tmscal.models.simulate import simulate
@@ -131,7 +131,6 @@ class Fitted:
     auto: dict
     stage_s: dict
     warnings: list
-    tau: float  # the slowest time constant of the data (s): the relaxation start's
 
 
 @dataclass
@@ -442,35 +441,31 @@ def _switched(per_group: dict, val: list[Piece], judge, scale, prefer) -> Select
 
 
 # --- the refit on train + validation --------------------------------------------------------
-def _fit_structure(setup, option: Option, fit_pieces, out_thr, recipe, executor, progress, where, tau, base=None):
-    """The chosen option's structure (its λ, per state or one, and its stage) fitted on ``fit_pieces``."""
-    lam = option.lam
-    per_state = isinstance(lam, (list, tuple))
-    relax = option.stage.endswith("relaxation refined")
-    thresholds = sorted(set(lam)) if per_state else [recipe.optimizer.thresholds[0] if relax else float(lam)]
-    sub = replace(setup, optimizer=setup.optimizer.model_copy(update={"thresholds": thresholds}))
-    models, contraction, _ = fit_models(sub, fit_pieces, [], base, output_thresholds=out_thr)
-    if relax:
-        model = _relaxation_model(setup, fit_pieces, tau, models[0])
-    elif per_state:
-        coef = np.column_stack([models[thresholds.index(t)].coef[:, j] for j, t in enumerate(lam)])
-        model = models[0]._replace(coef=coef, active=coef != 0,
-                                   meta={**models[0].meta, "threshold": list(lam), "lambda": "per state"})
-    else:
-        model = models[0]
-    info = None
+def _fit_structure(setup, option: Option, fit_pieces, out_thr, recipe, executor, progress, where, base=None):
+    """The chosen option's structure fitted on ``fit_pieces``: a sparse option's regression again
+    at its λ (one, or one per state); a refined option's terms refined again on free-run error
+    over segments of ``fit_pieces``, from the selected coefficients, at the selected horizon,
+    with the output equations fitted again at their λ."""
     if option.stage.endswith("refined"):
+        out_coef, out_active, _ = fit_outputs(setup, fit_pieces, [], out_thr)
+        start = option.model._replace(output_coef=out_coef, output_active=out_active)
         spec = recipe.refine
         if option.refine and "segment_s" in option.refine:  # the horizon the selected refinement used
             seg = option.refine["segment_s"]
-            n_seg = dict(spec.horizons()).get(seg, spec.horizons()[0][1])
-            spec = spec.model_copy(update={"segment_s": seg, "n_segments": n_seg})
-        info, refined = _refine_model(model, fit_pieces, spec, recipe.seed, contraction, executor, progress,
-                                      f"{where} (refit)")
-        if refined is None:
-            return model, info
-        model = refined
-    return model, info
+            spec = spec.model_copy(update={"segment_s": seg, "n_segments": dict(spec.horizons()).get(seg, spec.horizons()[0][1])})
+        info, refined = _refine_model(start, fit_pieces, spec, recipe.seed, contraction_for(setup, fit_pieces, out_coef),
+                                      executor, progress, f"{where} (refit)")
+        return (refined if refined is not None else start), info
+    lam = option.lam
+    per_state = isinstance(lam, (list, tuple))
+    thresholds = sorted(set(lam)) if per_state else [float(lam)]
+    sub = replace(setup, optimizer=setup.optimizer.model_copy(update={"thresholds": thresholds}))
+    models, _, _ = fit_models(sub, fit_pieces, [], base, output_thresholds=out_thr)
+    if not per_state:
+        return models[0], None
+    coef = np.column_stack([models[thresholds.index(t)].coef[:, j] for j, t in enumerate(lam)])
+    return models[0]._replace(coef=coef, active=coef != 0,
+                              meta={**models[0].meta, "threshold": list(lam), "lambda": "per state"}), None
 
 
 def refit(fitted: Fitted, executor, progress) -> tuple[dict, dict, list]:
@@ -492,7 +487,7 @@ def refit(fitted: Fitted, executor, progress) -> tuple[dict, dict, list]:
             sel.kind == "per_configuration" and recipe.models.borrow and "global" in recipe.models.candidates):
         g_opt = fitted.candidates[0].options[None]
         refit_global, _ = _fit_structure(fitted.setup, g_opt, train + val, fitted.out_thr.get(None), recipe, executor,
-                                         progress, " [global]", fitted.tau)
+                                         progress, " [global]")
     groups, tr, va = _groups(recipe, "global" if sel.kind == "global" else "per_configuration", train, val)
     final = {}
     for g in groups:
@@ -504,7 +499,7 @@ def refit(fitted: Fitted, executor, progress) -> tuple[dict, dict, list]:
         else:
             base = refit_global.coef if (g is not None and recipe.models.borrow and refit_global is not None) else None
             model, rinfo = _fit_structure(fitted.setup, o, fit_pieces, fitted.out_thr.get(g), recipe, executor, progress,
-                                          where, fitted.tau, base)
+                                          where, base)
         if rinfo is not None and rinfo.get("status") in ("failed", "partly failed"):
             warnings.append(IdentifyWarning("refine_failed", f"the refinement of the refit{where} failed: {rinfo.get('message')}"))
         probe = _sample(fit_pieces, STABILITY_TRAIN_CASES, recipe.seed)
@@ -672,7 +667,7 @@ def fit_select(recipe: SindyRecipe, ds, roles, raw: dict, sc: SC.Scales, executo
             warnings.append(IdentifyWarning("refine_skipped", f"refinement skipped: {o.refine['message']}", degrades=False))
     attribute = None if best.kind == "global" else recipe.models.attribute
     return Fitted(recipe, pieces, setup, judge, sweep, candidates, best, attribute, out_thr, scale, lags, lag_history,
-                  relations, corr, reduction, auto, stage_s, warnings, sc.tau_slow)
+                  relations, corr, reduction, auto, stage_s, warnings)
 
 
 def _variant(recipe: SindyRecipe, sets: dict, what: str) -> SindyRecipe:

@@ -166,6 +166,8 @@ class SplitSpec(Section):
     by: Literal["case", "time"] = "case"
     fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
     stratify: list[str] = Field(default_factory=lambda: ["configuration", "climate"])
+    subset: int | None = Field(default=None, ge=3, description="use only this many cases, spread over the stratify groups "
+                                                              "(a quick run on part of a large dataset)")
     refit: bool = Field(default=True, description="after selection on validation, fit the chosen structure (λ, stage, "
                                                     "lags) again on train + validation; test stays untouched")
 

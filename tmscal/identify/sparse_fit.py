@@ -250,6 +250,14 @@ def fit_states(setup: FitSetup, train: list[Piece], out_coef: np.ndarray, base: 
     return fits, contraction
 
 
+def contraction_for(setup: FitSetup, pieces: list[Piece], out_coef: np.ndarray) -> "Contraction | None":
+    """The contraction constraints of ``pieces``' state equations (None without ``[stability] contraction``)."""
+    spec = setup.stability
+    if spec is None or not spec.contraction or not pieces:
+        return None
+    return Contraction.build(setup, pieces, out_coef, _gram(pieces, *state_regression(setup, out_coef)))
+
+
 @dataclass
 class Contraction:
     """The contraction constraints (:mod:`tmscal.identify.stability`) of one training set's state

@@ -90,3 +90,27 @@ def split_time(n_samples: int, fractions: Sequence[float] = (0.6, 0.2, 0.2)) -> 
     if a < 3 or b - a < 3 or n_samples - b < 3:
         raise ConfigError(f"split by time: {n_samples} samples leave a set with fewer than 3 at fractions {list(fractions)}")
     return {"train": slice(0, a), "validation": slice(a, b), "test": slice(b, n_samples)}
+
+
+def subset_cases(attrs: Sequence[Mapping], n: int, stratify: Sequence[str] = (), seed: int = 0) -> list[int]:
+    """``n`` case indices spread over the ``stratify`` groups: each group shuffled with the seed,
+    then dealt one case per group in turn until ``n`` are taken (all when ``n`` >= the cases).
+
+    Returns
+    -------
+    list of int
+        Sorted case indices.
+    """
+    if n >= len(attrs):
+        return list(range(len(attrs)))
+    groups: dict[tuple, list[int]] = defaultdict(list)
+    for i, a in enumerate(attrs):
+        groups[tuple(str(a.get(k, "")) for k in stratify)].append(i)
+    rng = np.random.default_rng((seed, 1))
+    queues = [list(rng.permutation(groups[k])) for k in sorted(groups)]
+    out: list[int] = []
+    while len(out) < n:
+        for q in queues:
+            if q and len(out) < n:
+                out.append(int(q.pop(0)))
+    return sorted(out)
