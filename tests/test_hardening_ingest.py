@@ -168,3 +168,11 @@ def test_ingest_leaves_nothing_when_the_report_fails(work, capsys, monkeypatch):
     assert code == 5 and err.startswith("internal error (a bug in tmscal): RuntimeError: the renderer broke")
     assert store.locate("d", work / "store") is None and not leftovers(work)
     assert not (work / "reports").exists()
+
+
+def test_a_long_row_among_short_ones_is_read(tmp_path):
+    src = tmp_path / "long.csv"
+    src.write_text("t,note,x\n" + "".join(f"{i},a,{i}\n" for i in range(100)) + "100," + "b" * (5 << 20) + ",5\n101,c,6\n")
+    raw = read_source(src, text_columns={"note"})  # a 5 Mi-character cell: larger than a block, read in larger ones
+    np.testing.assert_array_equal(raw.columns["x"][-3:], [99, 5, 6])
+    assert len(raw.columns["note"][100]) == 5 << 20

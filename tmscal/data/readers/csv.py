@@ -168,6 +168,10 @@ class _ConversionError(Exception):
     """pyarrow refused to convert a cell: read again as text."""
 
 
+class _RowTooLong(Exception):
+    """A row did not fit in one block."""
+
+
 class _Stream:
     """The file's data rows, streamed block by block through pyarrow."""
 
@@ -175,15 +179,50 @@ class _Stream:
         self.path, self.headers, self.raw, self.wanted = path, headers, raw, wanted
         self.sep, self.decimal, self.skip, self.encoding, self.line_of = sep, decimal, skip, encoding, line_of
         # a block must hold a whole row; rows far longer than the sampled ones are refused below
-        self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))
+        self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))  # bytes: 4 per character at most
         # rows the file holds if its rows are like the sampled ones (capped: a guess, not a promise)
         self.expected_rows = int(min(path.stat().st_size / max(longest * 0.8, 1.0) + 16, MAX_EXPECTED_ROWS))
 
     def read(self, types, convert) -> dict[str, np.ndarray]:
         """Every wanted column as numpy: ``convert(name, text cells, first row index)`` per block
-        when given, else pyarrow's own conversion (:class:`_ConversionError` if it refuses)."""
+        when given, else pyarrow's own conversion (:class:`_ConversionError` if it refuses).
+        A row longer than a block (far longer than the sampled rows) is read again with blocks
+        four times as large, up to the longest line allowed."""
+        while True:
+            try:
+                return self._read(types, convert)
+            except _RowTooLong as exc:
+                too_long = self._too_long_line(exc.args[0])
+                if too_long is not None or self.block >= 4 * MAX_LINE_CHARS:
+                    raise too_long or self._parse_error(None) from None
+                self.block *= 4
+
+    def _too_long_line(self, rows_read: int) -> DataError | None:
+        """The error for a line beyond :data:`MAX_LINE_CHARS` in the block after ``rows_read``
+        data rows, if there is one (so a file of junk is refused without reading it in larger
+        blocks first)."""
+        with open(self.path, encoding=self.encoding, errors="replace", newline=None) as fh:
+            number, row, seen = 0, -1, 0
+            while seen < 2 * self.block:
+                line = fh.readline(MAX_LINE_CHARS + 1)
+                if not line:
+                    return None
+                number += 1
+                if number <= self.skip or not line.strip():
+                    continue
+                row += 1
+                if row < rows_read:
+                    continue
+                if len(line) > MAX_LINE_CHARS:
+                    return DataError(f"the line is longer than {MAX_LINE_CHARS >> 20} Mi characters; expected one "
+                                     f"sample per line", file=self.path, row=number)
+                seen += len(line)
+        return None
+
+    def _read(self, types, convert) -> dict[str, np.ndarray]:
         columns = {n: _Column(self.expected_rows) for n in self.wanted}
         pool = pa.default_memory_pool()
+        n_rows = 0
         try:
             reader = pacsv.open_csv(
                 self.path,
@@ -197,7 +236,6 @@ class _Stream:
                     strings_can_be_null=True,
                 ),
             )
-            n_rows = 0
             while True:
                 try:
                     batch = reader.read_next_batch()
@@ -212,12 +250,14 @@ class _Stream:
         except pa.ArrowInvalid as exc:
             if "conversion error" in str(exc) and convert is None:
                 raise _ConversionError from None
+            if "straddl" in str(exc):
+                raise _RowTooLong(n_rows) from None
             raise self._parse_error(exc) from None
         except UnicodeDecodeError as exc:
             raise DataError(f"not {self.encoding} text: {exc.reason}", file=self.path) from None
         return {n: columns.pop(n).array() for n in list(columns)}
 
-    def _parse_error(self, exc: Exception) -> DataError:
+    def _parse_error(self, exc: Exception | None) -> DataError:
         """A :class:`DataError` at the first line that is too long or whose field count differs
         from the header's; memory stays bounded however long the line."""
         with open(self.path, encoding=self.encoding, errors="replace", newline=None) as fh:
@@ -227,10 +267,10 @@ class _Stream:
                 if not line:
                     break
                 number += 1
-                if len(line) > MAX_LINE_CHARS or (len(line) >= self.block and number > self.skip):
+                if len(line) > MAX_LINE_CHARS:
                     return DataError(
-                        f"the line is longer than {min(MAX_LINE_CHARS, self.block) >> 20} Mi characters, far longer than "
-                        f"the rows before it; expected one sample per line", file=self.path, row=number,
+                        f"the line is longer than {MAX_LINE_CHARS >> 20} Mi characters; expected one sample per line",
+                        file=self.path, row=number,
                     )
                 if number <= self.skip or not line.strip():
                     continue
@@ -240,7 +280,8 @@ class _Stream:
                         f"expected {len(self.headers)} fields as in the header, found {len(row)}", file=self.path,
                         row=number,
                     )
-        return DataError(f"cannot parse as CSV: {str(exc).splitlines()[0]}", file=self.path)
+        reason = str(exc).splitlines()[0] if exc is not None else "a row longer than any block"
+        return DataError(f"cannot parse as CSV: {reason}", file=self.path)
 
 
 class _Column:
