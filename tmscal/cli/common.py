@@ -111,9 +111,10 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     from tmscal.runs import recipe_info, start_run
 
     recipe = load_recipe(recipe_path, command, dataset=dataset, overrides=list(overrides))
-    run = start_run(command, name=recipe.name, out_root=out, recipe=recipe_info(recipe_path), seed=recipe.seed)
-    run.extra["recipe_resolved"] = recipe.model_dump(mode="json")
+    info, resolved = recipe_info(recipe_path), recipe.model_dump(mode="json")
+    run = start_run(command, name=recipe.name, out_root=out, recipe=info, seed=recipe.seed)
     with recording(run, quiet):
+        run.extra["recipe_resolved"] = resolved
         with Executor(jobs, scheduler) as executor:
             ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
             metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import html
 import io
 import re
+import warnings
 
 import numpy as np
 from cycler import cycler
@@ -96,10 +97,14 @@ def figure_svg(fig, id_prefix: str = "fig-") -> str:
     draw = {LineFigure: _draw_lines, BarFigure: _draw_bars, HeatmapFigure: _draw_heatmap}.get(type(fig))
     if draw is None:
         raise ArtifactError(f"cannot draw {type(fig).__name__}: not a LineFigure, BarFigure or HeatmapFigure")
-    with rc_context(STYLE):
-        mpl_fig = draw(fig)
-        buf = io.StringIO()
-        mpl_fig.savefig(buf, format="svg", metadata=_NO_METADATA)
+    with rc_context(STYLE), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # overflow in matplotlib's own arithmetic: refused below
+        try:
+            mpl_fig = draw(fig)
+            buf = io.StringIO()
+            mpl_fig.savefig(buf, format="svg", metadata=_NO_METADATA)
+        except (ValueError, OverflowError, FloatingPointError) as exc:  # e.g. values near 1e308: no axis spans them
+            raise ArtifactError(f"figure {fig.title!r} cannot be drawn ({type(exc).__name__}: {exc})") from None
     width_in = mpl_fig.get_figwidth()
     return _inline(buf.getvalue(), id_prefix, width_percent=100.0 * width_in / FULL_WIDTH, label=fig.title)
 
