@@ -31,7 +31,7 @@ from tmscal.tomlfiles import explain, read_toml
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy")
+KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sindy", "tmscal.ocp_assessment")
 
 
 class Section(BaseModel):
@@ -77,13 +77,15 @@ def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
 @dataclass
 class RunContext:
     """What a runner gets besides its recipe: progress bars, the executor, the run's artifacts
-    folder, the dataset store, and the run's warnings (:meth:`warn`)."""
+    folder, the dataset store, the run's warnings (:meth:`warn`), and the reports root
+    (``--out``), under which ``[model] run = "STEM"`` finds ``<out_root>/STEM/latest``."""
 
     progress: Any = None
     executor: Any = None
     artifacts: Path | None = None
     store: Path | None = None
     warnings: list = field(default_factory=list)
+    out_root: Path = Path("reports")
 
     def warn(self, code: str, message: str, *, degrades: bool = True) -> None:
         """Record a :class:`~tmscal.runs.RunWarning`: listed in ``summary.json`` and at the top of

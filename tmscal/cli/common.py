@@ -116,7 +116,7 @@ def run_recipe(command: str, recipe_path, *, dataset=None, overrides=(), out="re
     with recording(run, quiet):
         run.extra["recipe_resolved"] = resolved
         with Executor(jobs, scheduler) as executor:
-            ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings)
+            ctx = RunContext(progress(quiet), executor, run.artifacts, store, run.warnings, Path(out))
             metrics, document, dataset_info = runner_of(recipe.kind)(recipe, ctx)
             run.metrics, run.document, run.dataset = metrics, document, dataset_info
             verdicts = check_acceptance(recipe, metrics)
