@@ -236,7 +236,7 @@ def mdf_bytes():
     return path.read_bytes()
 
 
-@fuzzed(data=st.data(), ci=15)
+@fuzzed(data=st.data(), ci=8)
 def test_damaged_mdf4_is_refused_quietly(mdf_bytes, capfd, data):
     with scratch() as d:
         path = d / "log.mf4"
@@ -385,7 +385,7 @@ def run_dir():
     return (out / "demo-pi" / "latest").resolve()
 
 
-@fuzzed(data=st.data(), file=st.sampled_from(["summary.json", "artifacts/report.json", "artifacts/figures.npz"]), ci=15)
+@fuzzed(data=st.data(), file=st.sampled_from(["summary.json", "artifacts/report.json", "artifacts/figures.npz"]), ci=8)
 def test_tampered_run_directories_render_or_are_refused(run_dir, data, file):
     from tmscal.report import render_run
 

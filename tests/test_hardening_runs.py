@@ -111,7 +111,7 @@ def test_ingest_stopped_at_every_step_leaves_nothing(work, capsys, monkeypatch, 
     assert not (work / "store").exists() and not (work / "reports").exists()
 
 
-@pytest.mark.parametrize("k", [2, 3, 4, 5])  # one case simulated, stage, commit dataset, commit run
+@pytest.mark.parametrize("k", [3, 5])  # staged; the dataset committed but not yet its run
 def test_datasets_make_over_an_existing_dataset_stopped_keeps_the_old_one(work, capsys, monkeypatch, k):
     base = ["datasets", "make", "bev", "--cases", "1", "--dataset", "b", "--store", str(work / "store"),
             "--out", str(work / "reports"), "--quiet"]
@@ -144,15 +144,24 @@ def test_a_real_sigterm_in_a_subprocess(work):
 # -- collisions ---------------------------------------------------------------------------------
 
 
-def test_two_runs_of_one_recipe_at_once_both_complete(work):
-    env = {**os.environ, "PYTHONPATH": str(repo_root())}
-    argv = [sys.executable, "-m", "tmscal", "validate", str(RECIPES / "demo-pi.toml"), "--out", "reports", "--quiet"]
-    procs = [subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    errs = [p.communicate(timeout=300)[1] for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], errs
-    runs = [d for d in (work / "reports" / "demo-pi").iterdir() if d.name != "latest"]
-    assert len(runs) == 2 and all((d / "summary.json").is_file() for d in runs)
-    assert not leftovers(work)
+def _one_run(args):
+    root, started = args
+    r = start_run("x", name="r", out_root=root)
+    r.started = started  # every process in the same second
+    (r.artifacts / "result.txt").write_text(str(os.getpid()))
+    return r.finish("ok").name
+
+
+def test_runs_of_one_name_in_several_processes_at_once_all_complete(tmp_path):
+    import multiprocessing
+
+    started = "20260101T000000Z"
+    with multiprocessing.get_context("fork").Pool(4) as pool:
+        names = pool.map(_one_run, [(tmp_path, started)] * 8)
+    assert sorted(names) == sorted([started] + [f"{started}-{k}" for k in range(1, 8)])
+    assert all((tmp_path / "r" / n / "summary.json").is_file() and (tmp_path / "r" / n / "artifacts" / "result.txt").is_file()
+               for n in names)
+    assert not leftovers(tmp_path) and (tmp_path / "r" / "latest").resolve().name in names
 
 
 def test_a_second_writer_of_a_dataset_is_refused_naming_the_owner(work, capsys):

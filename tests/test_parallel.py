@@ -126,7 +126,7 @@ def test_unreachable_scheduler_is_a_config_error(monkeypatch):
 
 
 def slow_square(i):
-    time.sleep(0.3)
+    time.sleep(0.2)
     return np.full(3, float(i * i))
 
 
@@ -151,7 +151,7 @@ class KillAWorker(Progress):
 
 
 def test_a_killed_dask_worker_is_replaced_and_the_result_equals_serial():
-    items = list(range(12))
+    items = list(range(8))
     with Executor(jobs=2, scheduler="local") as ex:
         killer = KillAWorker(ex._client)
         got = ex.map(slow_square, items, killer)

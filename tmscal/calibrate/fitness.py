@@ -37,7 +37,7 @@ from tmscal.calibrate.trim import SplitChannel, Trim
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached
 from tmscal.models.linearise import linearise
-from tmscal.models.protocol import Model
+from tmscal.models.protocol import Model, casadi_name
 from tmscal.models.simulate import choose_substeps, step_function
 from tmscal.progress import Progress
 
@@ -293,7 +293,7 @@ def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: 
         one = ca.Function("one", [X, U, D, P], [step(X, U, D, Pm), out(X, U, D, Pm)[i_y, :]])
         acc = one.mapaccum("acc", n_steps + 1, [0], [0])
         _, Y = acc(X, ca.repmat(U, 1, n_steps + 1), ca.repmat(D, 1, n_steps + 1), ca.repmat(P, 1, n_steps + 1))
-        return ca.Function(f"{model.name}_responses", [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T])
+        return ca.Function(casadi_name(model.name, "responses"), [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T])
 
     return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), int(i_y)), model, build)
 

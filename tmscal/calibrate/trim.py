@@ -34,7 +34,7 @@ from scipy.optimize import brentq
 
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached, symbols
-from tmscal.models.protocol import Model
+from tmscal.models.protocol import Model, casadi_name
 from tmscal.results import SolveResult
 
 MAX_ITER = 60
@@ -349,9 +349,9 @@ def _residual_function(model: Model, i_y: tuple, i_u: int, split: tuple, primary
         R = ca.vertcat(model.f(x, uf, d, p), *[y[i] - target[k] for k, i in enumerate(i_y)])
         if primary_free:
             z = ca.vertcat(x, v, s)
-            return ca.Function(f"{model.name}_trim", [z, u, d, p, target], [R, ca.jacobian(R, z)])
+            return ca.Function(casadi_name(model.name, "trim"), [z, u, d, p, target], [R, ca.jacobian(R, z)])
         zs = ca.vertcat(x, s)
-        return ca.Function(f"{model.name}_trim_held", [x, u, d, p, target, s], [R, ca.jacobian(R, zs)])
+        return ca.Function(casadi_name(model.name, "trim_held"), [x, u, d, p, target, s], [R, ca.jacobian(R, zs)])
 
     return cached(("trim", i_y, i_u, split, primary_free), model, build)
 

@@ -33,7 +33,7 @@ from tmscal.control.base import LoopSignals, Observation, index_map
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached, symbols
 from tmscal.models.linearise import equilibrium
-from tmscal.models.protocol import Model
+from tmscal.models.protocol import Model, casadi_name
 from tmscal.models.simulate import _rk4, choose_substeps, eigenvalues
 
 METHODS = ("measured", "ekf", "plant")
@@ -46,7 +46,7 @@ def _step_jacobians(model: Model, dt: float, substeps: int) -> ca.Function:
         x, u, d, p = symbols(model)
         F = _rk4(model, x, u, d, p, dt, substeps)
         h = model.h(x, u, d, p)
-        return ca.Function(f"{model.name}_ekf", [x, u, d, p], [F, ca.jacobian(F, x), h, ca.jacobian(h, x)])
+        return ca.Function(casadi_name(model.name, "ekf"), [x, u, d, p], [F, ca.jacobian(F, x), h, ca.jacobian(h, x)])
 
     return cached(("ekf", float(dt), int(substeps)), model, build)
 
