@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import ConfigDict, Field, field_validator
 
 from tmscal.control.ocp import OCP, Bounds, Cost, evaluate_cost, operating_points
 from tmscal.control.ocp_bounds import actuator_states, check_input_box, full_box, ocp_box
@@ -58,6 +58,8 @@ class CasesSpec(Section):
 
 
 class BoundsSpec(Section):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=True)  # limits may be -inf / inf: unbounded
+
     mode: Literal["trusted", "plant"] = Field(default="trusted", description="the box of the sweep")
     margin: float = Field(default=0.05, ge=0, description="training range widened by this share of its width per side")
     configuration: str | None = Field(default=None, description="whose training range (default: the model's configuration)")

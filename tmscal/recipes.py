@@ -35,9 +35,11 @@ KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sind
 
 
 class Section(BaseModel):
-    """Base of every recipe section: unknown keys are errors."""
+    """Base of every recipe section: unknown keys are errors, and numbers are finite (a section
+    whose numbers may be infinite, such as bounds, says ``allow_inf_nan=True``; NaN is refused
+    everywhere, by the loader)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ChannelRoles(Section):
@@ -187,10 +189,10 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
 
 
 def _check_finite(value, where: str, key: str = "") -> None:
-    """No NaN or infinity anywhere in a recipe (TOML writes them ``nan``, ``inf``): every
-    number a recipe sets is a finite setting or threshold."""
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ConfigError(f"{where}: key {key!r} is {value}; a recipe takes finite numbers only")
+    """No NaN anywhere in a recipe (TOML writes it ``nan``): no setting or threshold means
+    "not a number". Infinity is refused by the sections' own validation where it means nothing."""
+    if isinstance(value, float) and math.isnan(value):
+        raise ConfigError(f"{where}: key {key!r} is nan; a recipe takes numbers only (inf only where a bound may be open)")
     items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
     for k, v in items:
         _check_finite(v, where, f"{key}[{k}]" if isinstance(k, int) else f"{key}.{k}" if key else str(k))

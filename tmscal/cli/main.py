@@ -60,14 +60,23 @@ def run(argv: list[str] | None = None) -> int:
     """Run the CLI on ``argv`` and return the exit code (never raises)."""
     _register()
     argv = list(sys.argv[1:] if argv is None else argv)
-    _state["debug"] = "--debug" in argv
-    interrupt.reset_steps()
+    outer = _state.get("depth", 0) == 0  # quickstart runs commands through run() too
+    if outer:
+        _state["debug"] = "--debug" in argv
+        interrupt.reset_steps()
+    _state["depth"] = _state.get("depth", 0) + 1
     try:
+        if not outer:
+            return _run(argv)
         with interrupt.handling_signals():
             return _run(argv)
     except interrupt.Interrupted as exc:  # a signal during the clean-up of another failure
+        if not outer:
+            raise
         _error("interrupted")
         return exc.exit_code
+    finally:
+        _state["depth"] -= 1
 
 
 def _error(message: str) -> None:
@@ -84,6 +93,8 @@ def _run(argv: list[str]) -> int:
         _error(f"error: {exc}")
         return exc.exit_code
     except interrupt.Interrupted as exc:
+        if _state["depth"] > 1:  # a command inside another (quickstart): the signal stops the outer one too
+            raise
         _error("interrupted")
         return exc.exit_code
     except (click.exceptions.Exit, typer.Exit) as exc:

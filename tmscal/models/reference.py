@@ -24,7 +24,6 @@ and its provenance (run, recipe, dataset and artifact, with hashes).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -279,10 +278,9 @@ def make_command(stem: str, out_root: str | os.PathLike = "reports") -> str:
 
 
 def _summary(run_dir: Path) -> dict:
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"run {run_dir}: cannot read summary.json ({exc})") from None
+    from tmscal.runs import load_summary
+
+    summary = load_summary(run_dir)  # checked key by key: an ArtifactError names what is wrong
     if summary.get("status") == "error":
         raise ConfigError(f"run {run_dir} ended in error ({summary.get('message', '')}); it holds no model to use")
     return summary
