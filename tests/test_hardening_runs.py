@@ -82,6 +82,19 @@ def test_an_unexpected_exception_is_an_internal_error_exit_5(work, capsys, monke
     assert err.startswith("internal error (a bug in tmscal): ZeroDivisionError") and "--debug" in err
 
 
+def test_a_full_disk_is_exit_2_not_an_internal_error(work, capsys, monkeypatch):
+    import errno
+
+    import tmscal.data.store as st
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(st, "list_datasets", full)
+    assert run(["datasets", "list"]) == 2
+    assert capsys.readouterr().err == "error: No space left on device\n"
+
+
 def test_an_out_that_is_a_file_is_exit_2_naming_it(work, capsys):
     (work / "reports").write_text("not a directory")
     assert run(["ingest", str(csv(work)), "--dataset", "d", "--store", str(work / "store"), "--out", "reports", "--quiet"]) == 2

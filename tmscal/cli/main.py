@@ -109,16 +109,23 @@ def _run(argv: list[str]) -> int:
         exc.show()
         return EXIT_USAGE
     except OSError as exc:
-        if exc.filename is None or exc.errno in (None, errno.EBADF, errno.EINVAL, errno.EFAULT):
+        machine = exc.errno in _MACHINE_ERRNOS or (exc.filename is not None and exc.errno not in _BUG_ERRNOS)
+        if not machine:
             return _internal(exc)
         # the machine, not the input or tmscal: a full disk, a read-only or unreadable place
         if _state["debug"]:
             traceback.print_exc()
-        where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
-        _error(f"error: {where}: {exc.strerror or exc}")
+        where = "" if exc.filename is None else f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "") + ": "
+        _error(f"error: {where}{exc.strerror or exc}")
         return EXIT_USAGE
     except Exception as exc:  # an unexpected failure is a bug; say so plainly
         return _internal(exc)
+
+
+_MACHINE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EMFILE, errno.ENFILE}
+"""OSErrors that are the machine's state (a full disk, no permission), whatever file they name."""
+_BUG_ERRNOS = {None, errno.EBADF, errno.EINVAL, errno.EFAULT}
+"""OSErrors that mean tmscal misused a file."""
 
 
 def _internal(exc: Exception) -> int:
