@@ -152,9 +152,9 @@ def detect_encoding(path: Path) -> str:
             return encoding
     nul = head.find(b"\0")
     if nul >= 0:
-        even, odd = head[0::2], head[1::2]
-        if min(even.count(0) / max(len(even), 1), odd.count(0) / max(len(odd), 1)) < 0.05 < max(
-                even.count(0) / max(len(even), 1), odd.count(0) / max(len(odd), 1)):
+        # UTF-16 text of Latin characters has a NUL in every other byte (odd ones LE, even ones BE)
+        shares = sorted(half.count(0) / max(len(half), 1) for half in (head[0::2], head[1::2]))
+        if shares[0] < 0.05 and shares[1] > 0.3:
             raise DataError(
                 "looks like UTF-16 text without a byte-order mark; save it as UTF-8 (or UTF-16 with a BOM)", file=path
             )
