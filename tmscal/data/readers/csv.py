@@ -143,7 +143,7 @@ def read(path: Path, *, columns=None, text_columns=(), sep=None, decimal=None) -
     text_cols = {
         n for n in wanted if n in text_columns and not all(_is_number(f.replace(decimal, ".")) or not f for f in sample[n])
     }
-    stream = _Stream(path, headers, raw, wanted, sep, decimal, skip, head.encoding, head.longest, line_of)
+    stream = _Stream(path, headers, raw, wanted, sep, decimal, skip, head.encoding, head.longest)
     try:
         out = stream.read(lambda n: pa.string() if n in text_cols else pa.float64(), convert=None)
     except _ConversionError:
@@ -175,10 +175,10 @@ class _RowTooLong(Exception):
 class _Stream:
     """The file's data rows, streamed block by block through pyarrow."""
 
-    def __init__(self, path, headers, raw, wanted, sep, decimal, skip, encoding, longest, line_of):
+    def __init__(self, path, headers, raw, wanted, sep, decimal, skip, encoding, longest):
         self.path, self.headers, self.raw, self.wanted = path, headers, raw, wanted
-        self.sep, self.decimal, self.skip, self.encoding, self.line_of = sep, decimal, skip, encoding, line_of
-        # a block must hold a whole row; rows far longer than the sampled ones are refused below
+        self.sep, self.decimal, self.skip, self.encoding = sep, decimal, skip, encoding
+        # a block must hold a whole row; a row far longer than the sampled ones is read again (read())
         self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))  # bytes: 4 per character at most
         # rows the file holds if its rows are like the sampled ones (capped: a guess, not a promise)
         self.expected_rows = int(min(path.stat().st_size / max(longest * 0.8, 1.0) + 16, MAX_EXPECTED_ROWS))
