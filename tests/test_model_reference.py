@@ -102,7 +102,7 @@ def test_run_reference_gives_the_model_and_the_training_box_of_its_configuration
     root, ds = run_tree
     res = resolve_model(ModelRef(run="tiny-sindy", configuration="heat_pumping"), out_root=root / "reports",
                         store=root / "store")
-    assert res.model.state_names == ["T", "u_act"] and res.model.name == "tiny_sindy_heat_pumping"
+    assert res.model.state_names == ["T", "u_act"] and res.model.name == "tiny-sindy:heat_pumping"
     assert res.configurations == CONFIGS and res.dataset == "tiny"
     train = split_cases(ds.cases, (0.6, 0.2, 0.2), ["configuration"], 5)["train"]
     mine = [i for i in train if ds.cases[i]["configuration"] == "heat_pumping"]

@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator
 
-from tmscal.control.ocp import OCP, Bounds, Cost, evaluate_cost, operating_points
+from tmscal.control.ocp import OCP, Bounds, Cost, choose_ocp_substeps, evaluate_cost, operating_points
 from tmscal.control.ocp_bounds import actuator_states, check_input_box, full_box, ocp_box
 from tmscal.data import store as S
 from tmscal.errors import ConfigError
@@ -484,12 +484,17 @@ def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T
     u_prev = case.inputs(plant)
     r = np.repeat(np.array(list(a.reference.values()))[None, :], N, 0)
     idx = [plant.output_names.index(n) for n in cost.track]
+
+    row = {"model_status": mo.status, "oracle_status": oo.status, "model_key": mo.key, "oracle_key": oo.key}
     full = a.plant_setup.bounds["plant"]
     s = cost.input_scale(plant, full.u_lo, full.u_hi)
-    row = {"model_status": mo.status, "oracle_status": oo.status, "model_key": mo.key, "oracle_key": oo.key}
+
+    # RK4 sub-steps stable over the whole input box, not only at the start (inputs change)
+    x0p = case.x0(plant)
+    m_sub = choose_ocp_substeps(plant, dt, operating_points(plant, x0p, d[0], full)).substeps
 
     def on_plant(U):
-        sim = simulate(plant, t, case.x0(plant), np.vstack([U, U[-1:]]), d)
+        sim = simulate(plant, t, x0p, np.vstack([U, U[-1:]]), d, method="rk4", substeps=m_sub)
         if sim.status != "ok":
             return sim, None
         return sim, evaluate_cost(cost, plant, dt, sim.y[1:, idx], U, r, u_prev, s)

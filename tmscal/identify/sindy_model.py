@@ -520,11 +520,8 @@ def model_from_record(record: ModelRecord) -> Model:
 def model_from_artifact(path, *, commands: bool | None = None) -> Model:
     """The protocol :class:`Model` of a ``tmscal.sindy-model`` artifact (what the SINDy runner
     saves), named by the file's stem; ``commands`` as in :meth:`SindyModel.to_model` (None: False)."""
-    from tmscal.models.protocol import valid_name
-
     path = Path(path)
-    return SindyModel.load(path).to_model(valid_name(path.stem if path.suffix == ".json" else path.name),
-                                          commands=bool(commands))
+    return SindyModel.load(path).to_model(path.stem if path.suffix == ".json" else path.name, commands=bool(commands))
 
 
 register_model_kind(MODEL_KIND, model_from_record)

@@ -64,13 +64,6 @@ def signals(names, units=None, lower=None, upper=None) -> tuple[Signal, ...]:
     return tuple(Signal(a, b, float(c), float(d)) for a, b, c, d in zip(names, units, lower, upper))
 
 
-def valid_name(text: str) -> str:
-    """``text`` as a name CasADi accepts for a Function (and so for a model): letters, digits and
-    single underscores, starting with a letter (``bev-sindy:heat_pumping`` -> ``bev_sindy_heat_pumping``)."""
-    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", text)).strip("_")
-    return name if name[:1].isalpha() else f"m_{name}"
-
-
 class SignalNames:
     """Name lists of a model's signal groups (``states``, ``inputs``, ``disturbances``, ``outputs``)."""
 

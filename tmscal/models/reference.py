@@ -34,7 +34,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from tmscal.errors import ConfigError, NotFoundError
-from tmscal.models.protocol import Model, valid_name
+from tmscal.models.protocol import Model
 from tmscal.recipes import Section
 
 ACTUATOR_SUFFIX = "_act"
@@ -229,8 +229,7 @@ def resolve_model(ref: ModelRef, *, out_root: str | os.PathLike = "reports", sto
 
     model = load_model(artifact, commands=ref.commands)
     stem = run_dir.parent.name if run_dir is not None and ref.run is not None else artifact.stem
-    label = "_".join(x for x in (stem, ref.candidate if ref.run is not None else None, configuration) if x)
-    model.name = valid_name(label)
+    model.name = ":".join(x for x in (stem, ref.candidate if ref.run is not None else None, configuration) if x)
     out = ResolvedModel(model, ref, source, configuration, configurations, artifact=artifact, run_dir=run_dir)
     out.provenance = {"source": source, "artifact": str(artifact), "artifact_sha256": _sha256(artifact),
                       "configuration": configuration, "candidate": ref.candidate, "commands": ref.commands}

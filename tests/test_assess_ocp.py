@@ -1,0 +1,146 @@
+"""`tmscal assess-ocp` end to end on a small exact model: metrics and statuses, the replay against
+the oracle, the budget's skipped runs, failures counted, a missing run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tmscal.cli.main import run
+from tmscal.data import store
+from tmscal.data.dataset import Channel, Dataset
+from tmscal.identify.sindy_model import SindyModel
+from tmscal.identify.terms import library, polynomial
+from tmscal.models.simulate import simulate
+from tmscal.plants.thermal_mass import NOMINAL, thermal_mass_model
+
+RECIPE = """
+kind = "ocp"
+[model]
+run = "tm-sindy"
+[plant]
+name = "thermal_mass"
+[cost]
+track = { T = 1.0 }
+reference = { T = 30.0 }
+moves = { V = 1.0 }
+[bounds]
+limits = { T = [-20.0, 90.0] }
+[sweep]
+horizons = [20, 40]
+interval_factors = [0.5, 1.0]
+plots = [[40, 40]]
+[replay]
+horizon = 40
+intervals = 40
+[solver]
+compile = false
+"""
+
+
+def exact_model() -> SindyModel:
+    """The thermal-mass plant's own equation in SINDy terms: C dT/dt = Q − V k (T − T_cool) − UA (T − T_amb)."""
+    lib = library(["T", "V", "Q", "T_cool", "T_amb"], polynomial(["T", "V", "Q", "T_cool", "T_amb"], 2))
+    C, k, UA = NOMINAL["C"], NOMINAL["k_max"], NOMINAL["UA"]
+    coef = np.zeros((len(lib), 1))
+    for term, c in {"Q": 1 / C, "T*V": -k / C, "V*T_cool": k / C, "T": -UA / C, "T_amb": UA / C}.items():
+        coef[lib.names.index(term), 0] = c
+    return SindyModel(terms=lib, coef=coef, states=["T"], inputs=["V"], disturbances=["Q", "T_cool", "T_amb"])
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    root = tmp_path_factory.mktemp("assess")
+    plant = thermal_mass_model()
+    rng = np.random.default_rng(0)
+    frames, cases = [], []
+    t = np.arange(61, dtype=float)
+    for i in range(6):
+        hot = i % 2 == 0
+        V = np.repeat(rng.uniform(0.2, 0.8, 7), 10)[:61]
+        D = np.column_stack([np.full(61, 8.0 if hot else 2.0), np.full(61, 20.0), np.full(61, 35.0 if hot else -15.0)])
+        sim = simulate(plant, t, [50.0 if hot else 10.0], V[:, None], D)
+        frames.append(pd.DataFrame({"case": i, "t": t, "T": sim.x[:, 0], "V": V, "Q": D[:, 0], "T_cool": D[:, 1],
+                                    "T_amb": D[:, 2]}))
+        cases.append({"label": f"c{i}", "climate": "hot" if hot else "cold", "configuration": "only"})
+    ds = Dataset("tm", pd.concat(frames, ignore_index=True),
+                 [Channel("T", "degC", "state"), Channel("V", "1", "input"), Channel("Q", "kW", "disturbance"),
+                  Channel("T_cool", "degC", "disturbance"), Channel("T_amb", "degC", "disturbance")], dt=1.0, cases=cases)
+    store.save(ds, store=root / "store")
+    run_dir = root / "reports" / "tm-sindy" / "20260101T000000Z"
+    (run_dir / "artifacts").mkdir(parents=True)
+    exact_model().save(run_dir / "artifacts" / "model.json")
+    (run_dir / "summary.json").write_text(json.dumps({
+        "status": "ok", "command": "identify", "recipe": {"name": "tm-sindy"}, "metrics": {"model_selected": "global"},
+        "dataset": {"name": "tm", "sha256": ds.content_sha256()},
+        "recipe_resolved": {"seed": 0, "split": {"by": "case", "fractions": [0.6, 0.2, 0.2], "stratify": ["climate"]}}}))
+    (run_dir.parent / "latest").symlink_to(run_dir.name)
+    recipe = root / "tm-ocp.toml"
+    recipe.write_text(RECIPE)
+    return root, recipe
+
+
+def assess(tree, *sets):
+    root, recipe = tree
+    code = run(["assess-ocp", str(recipe), "--out", str(root / "reports"), "--store", str(root / "store"), "--quiet",
+                *[a for s in sets for a in ("--set", s)]])
+    summary = json.loads((root / "reports" / "tm-ocp" / "latest" / "summary.json").read_text())
+    return code, summary
+
+
+def test_sweep_solves_and_the_exact_model_replays_as_the_oracle(tree):
+    code, s = assess(tree)
+    m = s["metrics"]
+    assert code == 0 and s["status"] == "ok", s["message"]
+    assert set(m["runs"]) == {"20_10_hot", "20_20_hot", "40_20_hot", "40_40_hot", "20_10_cold", "20_20_cold",
+                              "40_20_cold", "40_40_cold"}
+    for key, r in m["runs"].items():
+        assert r["status"] == "Solve_Succeeded" and r["iterations"] > 0 and r["solve_s"] > 0, key
+        assert set(r) >= {"status", "iterations", "solve_s", "objective", "input_std_frac", "T_bat_end",
+                          "T_bat_end_constant_inputs"}
+    assert m["solved_fraction"] == 1.0 and m["acceptable_fraction"] == 0.0 and m["skipped"] == 0
+    # hot: 50 °C with 8 kW cooled towards 30 °C: the OCP ends nearer than the case's first input held
+    hot = m["runs"]["40_40_hot"]
+    assert abs(hot["T_bat_end"] - 30) < abs(hot["T_bat_end_constant_inputs"] - 30)
+    # the model is the plant's own equation: its optimum replayed on the plant is the oracle's
+    for box in ("trusted", "plant"):
+        for case in ("hot", "cold"):
+            assert m["replay"][box][case]["ratio"] == pytest.approx(1.0, abs=1e-5), (box, case)
+    assert m["bounds"]["trusted"]["V"][1] <= 0.8 + 0.05 * 0.6 + 1e-9  # the training range of V, widened by 5 %
+    assert m["bounds"]["plant"]["V"] == [0.0, 1.0]
+
+
+def test_report_renders_cleanly(tree):
+    from browser import assert_renders_cleanly
+
+    root, _ = tree
+    page = assert_renders_cleanly(root / "reports" / "tm-ocp" / "latest" / "index.html")
+    assert page.n_svg >= 4 and "Replay on the plant" in page.text and "Solve_Succeeded" in page.text
+
+
+def test_runs_beyond_the_budget_are_skipped_counted_and_warned(tree):
+    code, s = assess(tree, "sweep.budget_s=1e-9")
+    m = s["metrics"]
+    assert code == 4 and s["status"] == "degraded"
+    assert m["skipped"] == m["n_runs"] == 8 and m["solved_fraction"] == 0.0
+    assert all(r["status"] == "skipped" and r["iterations"] is None for r in m["runs"].values())
+    codes = {w["code"] for w in s["warnings"]}
+    assert {"ocp_skipped", "replay_solve_failed"} <= codes
+
+
+def test_failures_are_raw_statuses_counted_apart(tree):
+    code, s = assess(tree, "solver.ipopt={max_iter = 1}", "replay.enabled=false")
+    m = s["metrics"]
+    assert code == 4 and s["status"] == "degraded"
+    assert m["status_counts"] == {"Maximum_Iterations_Exceeded": 8} and m["solved_fraction"] == 0.0
+    assert any(w["code"] == "ocp_failed" and "8 of 8" in w["message"] for w in s["warnings"])
+
+
+def test_a_missing_model_run_names_the_command_that_makes_it(tree, capsys):
+    root, recipe = tree
+    code = run(["assess-ocp", str(recipe), "--out", str(root / "elsewhere"), "--store", str(root / "store"), "--quiet"])
+    assert code == 2
+    assert "make it with `tmscal identify tm-sindy.toml --out" in capsys.readouterr().err
