@@ -129,6 +129,7 @@ def test_datasets_make_over_an_existing_dataset_stopped_keeps_the_old_one(work, 
     base = ["datasets", "make", "bev", "--cases", "1", "--dataset", "b", "--store", str(work / "store"),
             "--out", str(work / "reports"), "--quiet"]
     assert run(base) == 0
+    capsys.readouterr()  # the first run's report path (printed also with --quiet)
     before = digest(work / "store" / "b")
     runs_before = sorted((work / "reports" / "datasets-make-b").iterdir())
     got, err = interrupted(work, capsys, monkeypatch, f"TERM@{k}", [*base[:-1], "--seed", "5", "--force", "--quiet"])

@@ -51,11 +51,11 @@ def finish(run: Run, status: str, message: str = "", quiet: bool = False) -> Pat
     silences the progress bars and chatter; a run that ends in an error leaves its one error line
     alone then)."""
     final = run.finish(status, message, render=render_run)
-    _say_report(final, quiet, status)
+    say_report(final, quiet, status)
     return final
 
 
-def _say_report(final: Path, quiet: bool, status: str = "ok") -> None:
+def say_report(final: Path, quiet: bool, status: str = "ok") -> None:
     if not quiet or status != "error":
         console.print(f"report: {safe(final / 'index.html')}")
 
@@ -67,6 +67,9 @@ def finish_with_dataset(run: Run, writer, status: str = "ok", message: str = "",
     writer undoes its commit), so a user never finds a dataset without its report or a
     report of a dataset that is not there.
 
+    The caller says where the report is (:func:`say_report`) once the writer's block has exited:
+    a signal up to then still undoes both, so no path is printed for a run that is rolled back.
+
     Returns
     -------
     Path
@@ -74,9 +77,7 @@ def finish_with_dataset(run: Run, writer, status: str = "ok", message: str = "",
     """
     run.prepare(status, message, render=render_run)
     writer.commit()
-    final = run.commit()
-    _say_report(final, quiet, status)
-    return final
+    return run.commit()
 
 
 @contextlib.contextmanager

@@ -16,7 +16,7 @@ import click
 import typer
 from typer.core import TyperGroup
 
-from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe
+from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe, say_report
 from tmscal.cli.main import datasets_app
 from tmscal.data import store
 from tmscal.runs import start_run
@@ -53,10 +53,11 @@ def make_dataset_run(maker, values: dict, *, dataset=None, jobs: int = 1, schedu
         degrading = [w for w in run.warnings if w.degrades]
         status = "degraded" if degrading else "acceptance_failed" if failed else "ok"
         message = "; ".join([f"{w.code}: {w.message}" for w in degrading] + [c.message for c in failed])
-        finish_with_dataset(run, writer, status, message, quiet)
+        final = finish_with_dataset(run, writer, status, message, quiet)
     if not quiet:
         console.print(f"dataset {safe(name)}: {ds.n_cases} cases, {len(ds.table)} samples, {len(ds.channels)} channels "
                       f"-> {safe(writer.target)}")
+    say_report(final, quiet, status)
     return EXIT_OF_STATUS[status]
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from tmscal.cli import options as O
-from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe
+from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe, say_report
 from tmscal.cli.main import app
 from tmscal.data import store
 from tmscal.data.ingest import DEFAULT_MAX_GAP, command_line_of, ingest as ingest_sources
@@ -69,7 +69,7 @@ def ingest(
         }
         run.extra = {"command_line": command_line, "store_path": str(writer.target)}
         run.document = ingest_report(ds)
-        finish_with_dataset(run, writer, "ok", quiet=quiet)
+        final = finish_with_dataset(run, writer, "ok", quiet=quiet)
     if not quiet:
         console.print(
             f"dataset {safe(dataset)}: {ds.n_cases} case(s), {len(ds.table)} samples, {len(ds.channels)} channels "
@@ -78,3 +78,4 @@ def ingest(
         reason = (ds.provenance["resampling"] or {}).get("reason")
         if reason:
             console.print(f"note: {safe(reason)}")
+    say_report(final, quiet)
