@@ -155,3 +155,15 @@ def test_bounds_come_from_the_fitted_range_within_physical_limits():
     assert (b["q"].lower, b["q"].upper) == (-10.0, 20.0)
     # judged on a piece whose measurements reach 30, the bounds widen to hold them by a span
     assert b["q"].widened(np.array([0.0, 30.0])) == (-10.0, 40.0)
+
+
+def test_free_runs_start_from_the_filtered_or_the_raw_first_sample(data):
+    spec = {"kind": "sindy", "dataset": "late", "derivatives": {"method": "central"}, "library": {"degree": 1},
+            "filter": {"kind": "forward", "window": 5}, "optimizer": {"thresholds": [0.001]},
+            "split": {"by": "time", "fractions": [0.5, 0.2, 0.3]}, "refine": {"enabled": False}}
+    res = identify(SindyRecipe.model_validate(spec), store_dir=data)
+    p = res.pieces["test"][0]
+    assert p.x[0, 0] != p.x_raw[0, 0]
+    for initial, start in (("filtered", p.x[0, 0]), ("raw", p.x_raw[0, 0])):
+        judge = E.Judge(res.judge.roles, res.judge.units, res.judge.bounds, initial)
+        assert E.free_run(res.final[None], p, judge).x[0, 0] == start

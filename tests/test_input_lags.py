@@ -102,3 +102,15 @@ def test_without_outputs_the_lag_is_chosen_on_the_state_equations(lagged_store):
     # measured 3 s: a central difference is the mean rate over two steps, which reads as about a
     # second more lag; the output equations (above) see the lag itself
     assert res.roles.outputs == [] and res.input_lags["u"] in (2.0, 3.0)
+
+
+def test_a_fixed_lag_is_used_as_given_not_chosen(lagged_store):
+    spec = {"kind": "sindy", "dataset": "lagged", "derivatives": {"method": "central"}, "library": {"degree": 1},
+            "output_library": {"degree": 1}, "optimizer": {"thresholds": [0.01]},
+            "split": {"by": "time", "fractions": [0.6, 0.2, 0.2]}, "refine": {"enabled": False},
+            "input_lags": {"fixed": {"u": 1.5}}}
+    res = identify(SindyRecipe.model_validate(spec), store_dir=lagged_store)
+    assert res.input_lags == {"u": 1.5} and res.lag_history == []  # a grid of one would have been tested against 0
+    assert metrics(res)["input_lags_s"] == {"u": 1.5}
+    with pytest.raises(Exception, match=r"input_lags.fixed \['v'\] are not inputs"):
+        identify(SindyRecipe.model_validate({**spec, "input_lags": {"fixed": {"v": 1.0}}}), store_dir=lagged_store)

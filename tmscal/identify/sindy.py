@@ -444,12 +444,12 @@ def _switched(per_group: dict, val: list[Piece], judge, scale, prefer) -> Select
 def _fit_structure(setup, option: Option, fit_pieces, out_thr, recipe, executor, progress, where, base=None):
     """The chosen option's structure fitted on ``fit_pieces``: a sparse option's regression again
     at its λ (one, or one per state); a refined option's terms refined again on free-run error
-    over segments of ``fit_pieces``, from the selected coefficients, at the selected horizon,
-    with the output equations fitted again at their λ."""
+    over segments of ``fit_pieces``, from the selected coefficients (so in at most half the
+    iterations), at the selected horizon, with the output equations fitted again at their λ."""
     if option.stage.endswith("refined"):
         out_coef, out_active, _ = fit_outputs(setup, fit_pieces, [], out_thr)
         start = option.model._replace(output_coef=out_coef, output_active=out_active)
-        spec = recipe.refine
+        spec = recipe.refine.model_copy(update={"max_iter": max(5, recipe.refine.max_iter // 2)})  # from a near optimum
         if option.refine and "segment_s" in option.refine:  # the horizon the selected refinement used
             seg = option.refine["segment_s"]
             spec = spec.model_copy(update={"segment_s": seg, "n_segments": dict(spec.horizons()).get(seg, spec.horizons()[0][1])})
