@@ -15,8 +15,12 @@ _cache: OrderedDict = OrderedDict()
 
 def symbols(model: Model) -> list:
     """Symbols ``[x, u, d, p]`` sized for ``model``: SX where ``f`` and ``h`` evaluate on SX
-    (SX functions evaluate several times faster), MX otherwise."""
+    (SX functions evaluate several times faster), MX otherwise, or when the model asks for MX
+    with ``meta["symbolic"] = "MX"`` (a model whose right-hand side calls vector-heavy functions,
+    such as a kernel regressor over hundreds of centres, which SX would expand into scalars)."""
     sizes = (model.nx, model.nu, model.nd, len(model.params))
+    if model.meta.get("symbolic") == "MX":
+        return [ca.MX.sym(n, k) for n, k in zip("xudp", sizes)]
     sx = [ca.SX.sym(n, k) for n, k in zip("xudp", sizes)]
     try:
         model.f.call(sx)

@@ -11,6 +11,7 @@ capacity rates and conductances in W/K, heat in W, temperatures in degC.
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 ARRANGEMENTS = ("counterflow", "crossflow approximate", "boiler")
 
@@ -65,6 +66,35 @@ def radiator_UA(m_air, hA_cool, hA_air0, m_air0, n_air):
     """
     hA_air = hA_air0 * (m_air / m_air0) ** n_air
     return 1 / (1 / hA_cool + 1 / hA_air)
+
+
+def film_UA(m_cool, m_air, hA_cool0, m_cool0, n_cool, hA_air0, m_air0, n_air):
+    """Overall conductance (W/K) of a radiator whose two films both depend on their flows.
+
+    Coolant side ``hA_cool0·(m_cool/m_cool0)^n_cool`` (turbulent tube flow, ``n_cool`` ≈ 0.8),
+    air side ``hA_air0·(m_air/m_air0)^n_air`` (louvered fins, ``n_air`` ≈ 0.5), in series.
+    """
+    hA_c = hA_cool0 * (m_cool / m_cool0) ** n_cool
+    hA_a = hA_air0 * (m_air / m_air0) ** n_air
+    return 1 / (1 / hA_c + 1 / hA_a)
+
+
+def radiator(C_cool, C_air, UA, T_cool_in, T_air_in):
+    """A crossflow radiator (both fluids unmixed) by effectiveness-NTU.
+
+    Parameters
+    ----------
+    C_cool, C_air : capacity rates (W/K) of the coolant and of the air.
+    UA : overall conductance (W/K).
+    T_cool_in, T_air_in : inlet temperatures (degC).
+
+    Returns
+    -------
+    Q : heat from the coolant to the air (W).
+    T_air_out : the air's outlet temperature (degC), which the next core in the air path sees.
+    """
+    Q = exchanger_heat(C_cool, C_air, UA, T_cool_in, T_air_in, "crossflow approximate")
+    return Q, T_air_in + Q / C_air
 
 
 def air_mass_flow(v_kmh, T_amb, area, k_ram, v_fan):
@@ -129,6 +159,62 @@ def pump_power(n, n_max, Q, dp, eta, P_idle):
     return dp * Q / 60.0 / eta / 1000.0 + P_idle * n / n_max
 
 
+def pump_curve_flow(n, n_max, dp0, a1, a2, R_loop):
+    """Flow (l/min) of a pump with the head curve ``Δp = dp0·s² + a1·s·Q − a2·Q²`` (``s = n/n_max``)
+    against a loop ``Δp = R_loop·Q²``: the positive root of ``(a2 + R)·Q² − a1·s·Q − dp0·s² = 0``,
+    ``Q = s·(a1 + √(a1² + 4·(a2 + R)·dp0)) / (2·(a2 + R))`` (proportional to speed, the affinity law).
+    """
+    c = a2 + R_loop
+    return n / n_max * (a1 + ca.sqrt(a1**2 + 4 * c * dp0)) / (2 * c)
+
+
+def bep_efficiency(phi, phi_bep, eta_max, width, eta_min):
+    """Efficiency of a turbomachine against its flow coefficient ``phi``: a parabola around the
+    best-efficiency point ``phi_bep`` (``eta_max``, falling to zero ``width·phi_bep`` away),
+    smoothly floored at ``eta_min`` (``eta_min + softplus``, so it stays differentiable)."""
+    eta = eta_max * (1 - ((phi - phi_bep) / (width * phi_bep)) ** 2)
+    k = 50.0
+    return eta_min + ca.log1p(ca.exp(k * (eta - eta_min))) / k
+
+
+def fan_isentropic_power(m_air, T_inlet, dp, p_in, eta, c_air=1006.0, gamma=1.4):
+    """Fan shaft power (W), seed eqs. (S11)–(S12).
+
+    ``Δh_s = c_air·T_inlet·(PR^((γ−1)/γ) − 1)`` with ``PR = (p_in + dp)/p_in`` and
+    ``Ẇ = ṁ_air·Δh_s/η``. ``T_inlet`` in degC (converted to K), ``dp`` and ``p_in`` in one
+    pressure unit.
+    """
+    pr = (p_in + dp) / p_in
+    return m_air * c_air * (T_inlet + 273.15) * (pr ** ((gamma - 1) / gamma) - 1) / eta
+
+
+def pump_shaft_power(m_liquid, dp_kPa, rho, eta):
+    """Pump shaft power (W), seed eqs. (S13)–(S14): ``Δh = Δp/ρ``, ``Ẇ = ṁ·Δh/η`` (Δp in kPa)."""
+    return m_liquid * 1000.0 * dp_kPa / rho / eta
+
+
+def quadratic_resistance(flows, dps):
+    """The ``R`` of ``Δp = R·Q²`` that fits a pressure-drop table best (least squares through the origin).
+
+    Parameters
+    ----------
+    flows, dps : array_like, shape (n,)
+        The table: flow (l/min) and pressure drop (kPa) at each row.
+    """
+    q2 = np.asarray(flows, dtype=float) ** 2
+    return float(np.dot(q2, np.asarray(dps, dtype=float)) / np.dot(q2, q2))
+
+
+def parallel(*R):
+    """Resistance (kPa/(l/min)²) of quadratic resistances in parallel, and each branch's share of the flow.
+
+    Conductances ``K = 1/√R`` add; branch ``i`` takes ``K_i / ΣK`` of the flow.
+    """
+    K = [1 / ca.sqrt(r) for r in R]
+    total = sum(K)
+    return 1 / total**2, [k / total for k in K]
+
+
 # --- heat sources --------------------------------------------------------------------------
 def motor_loss(P_trac, v_kmh, c0, cv, cP):
     """Electric-machine loss (kW): no-load ``c0``, iron ``cv·v``, copper ``cP·P_trac²``.
@@ -146,3 +232,47 @@ def inverter_loss(P_trac, e0, eP):
 def pack_resistance(T, R25, alpha):
     """Battery pack resistance (Ω) at cell temperature ``T``: ``R25·(1 + alpha·(25 − T))``."""
     return R25 * (1 + alpha * (25.0 - T))
+
+
+# --- look-up tables ----------------------------------------------------------------------
+class Table2D:
+    """A look-up table ``z(x, y)`` on a rectangular grid with bilinear interpolation.
+
+    Queries outside the grid are clamped to its edges (a calibration table is not
+    extrapolated). Numpy only: tables feed the measured disturbances, not the CasADi model.
+
+    Parameters
+    ----------
+    x : array_like, shape (n_x,)
+        Increasing grid of the first argument.
+    y : array_like, shape (n_y,)
+        Increasing grid of the second argument.
+    z : array_like, shape (n_x, n_y)
+        Table values.
+    """
+
+    def __init__(self, x, y, z):
+        self.x, self.y, self.z = (np.asarray(a, dtype=float) for a in (x, y, z))
+        if self.z.shape != (self.x.size, self.y.size):
+            raise ValueError(f"table of shape {self.z.shape} does not match the grids ({self.x.size}, {self.y.size})")
+        if np.any(np.diff(self.x) <= 0) or np.any(np.diff(self.y) <= 0):
+            raise ValueError("table grids must be strictly increasing")
+
+    def __call__(self, xq, yq):
+        """Bilinear interpolation at ``(xq, yq)`` (arrays of one shape); returns that shape."""
+        xq, yq = np.broadcast_arrays(np.asarray(xq, dtype=float), np.asarray(yq, dtype=float))
+        xc = np.clip(xq, self.x[0], self.x[-1])
+        yc = np.clip(yq, self.y[0], self.y[-1])
+        i = np.clip(np.searchsorted(self.x, xc, side="right") - 1, 0, self.x.size - 2)
+        j = np.clip(np.searchsorted(self.y, yc, side="right") - 1, 0, self.y.size - 2)
+        tx = (xc - self.x[i]) / (self.x[i + 1] - self.x[i])
+        ty = (yc - self.y[j]) / (self.y[j + 1] - self.y[j])
+        z = self.z
+        return ((1 - tx) * (1 - ty) * z[i, j] + tx * (1 - ty) * z[i + 1, j]
+                + (1 - tx) * ty * z[i, j + 1] + tx * ty * z[i + 1, j + 1])
+
+    @classmethod
+    def sample(cls, fn, x, y) -> "Table2D":
+        """The table of ``fn(x_i, y_j)`` on the grid (a calibration from a model or a bench)."""
+        X, Y = np.meshgrid(np.asarray(x, dtype=float), np.asarray(y, dtype=float), indexing="ij")
+        return cls(x, y, fn(X, Y))
