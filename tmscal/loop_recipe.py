@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Union
+from typing import Any, Literal, Union
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -67,6 +67,8 @@ class PlantSection(Section):
     params: dict[str, float] = Field(default_factory=dict, description="parameters overriding the drawn ones")
     perturb: float = Field(default=0.0, ge=0, lt=1, description="as `datasets make PLANT --perturb F`")
     seed: int = Field(default=0, description="as `datasets make PLANT --seed S` (the plant's draw, not the noise)")
+    options: dict[str, Any] = Field(default_factory=dict, description="the plant builder's options (structure, not numbers: "
+                                    "the HETV's heat_map = {run = \"hetv-grnn\"})")
     x0: dict[str, float] = Field(default_factory=dict)
     u0: dict[str, float] = Field(default_factory=dict)
 
@@ -174,7 +176,7 @@ def build_plant(spec: PlantSection) -> PlantSetup:
 
     draw = plant_draw(spec.name, spec.seed, spec.perturb)
     params = {**draw.params, **spec.params}
-    return PlantSetup(plant_model(spec.name, params or None), PlantDraw(params, draw.extras), params)
+    return PlantSetup(plant_model(spec.name, params or None, spec.options or None), PlantDraw(params, draw.extras), params)
 
 
 def build_cycle(recipe: ClosedLoopRecipe, condition: str, plant: PlantSetup) -> Cycle:

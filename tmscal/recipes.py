@@ -31,7 +31,7 @@ from tmscal.tomlfiles import explain, read_toml
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sindy", "tmscal.ocp_assessment")
+KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sindy", "tmscal.ocp_assessment", "tmscal.identify.grnn.runner")
 
 
 class Section(BaseModel):
@@ -66,6 +66,25 @@ class Recipe(Section):
     # set by load_recipe, not by the file
     name: str = Field(default="", exclude=True)
     path: str = Field(default="", exclude=True)
+
+
+class CompareSpec(Section):
+    """A ``[[compare]]`` variant: a name and dotted-key overrides (as ``--set``), run on the same data and split."""
+
+    name: str
+    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
+
+
+def variant_recipe(recipe: "Recipe", variant: CompareSpec) -> "Recipe":
+    """``recipe`` with ``variant``'s overrides, without comparisons or acceptance of its own; named
+    ``<recipe>:<variant>``. :class:`ConfigError` naming the variant and the key at fault."""
+    data = recipe.model_dump(mode="json", exclude={"compare", "acceptance"})
+    label = f"{recipe.path or recipe.name}: [[compare]] {variant.name!r}"
+    for key, value in variant.set.items():
+        set_dotted(data, key, value, f"{label}: {key!r}")
+    out = validate(type(recipe), data, label)
+    out.name, out.path = f"{recipe.name}:{variant.name}", recipe.path
+    return out
 
 
 def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:

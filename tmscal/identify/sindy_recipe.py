@@ -39,7 +39,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from tmscal.recipes import Recipe, Section, register
+from tmscal.recipes import CompareSpec, Recipe, Section, register
 
 
 AUTO = Literal["auto"]
@@ -250,11 +250,6 @@ class StructureSpec(Section):
     use_relations: bool = True
     min_r2: float = Field(default=0.995, gt=0, le=1)
     reduce_threshold: float = Field(default=0.98, gt=0, le=1)
-
-
-class CompareSpec(Section):
-    name: str
-    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
 
 
 class EvaluateSpec(Section):

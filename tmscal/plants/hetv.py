@@ -398,6 +398,37 @@ def hetv_model(params: dict | None = None, heat_map: str = "bench", energy: bool
     )
 
 
+def resolve_heat_map(spec, out_root="reports") -> str:
+    """A ``heat_map`` plant option as :func:`hetv_model` takes it.
+
+    ``"bench"``; ``{run = "hetv-grnn"}`` (that recipe's latest run under ``out_root``, or a path to a
+    run directory: its ``artifacts/grnn.json``); ``{artifact = "path/grnn.json"}``; or a path.
+    """
+    if isinstance(spec, str):
+        return spec
+    if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in ("run", "artifact"):
+        raise ConfigError(f"HETV plant option heat_map = {spec!r}: expected \"bench\", {{run = \"...\"}} or {{artifact = \"...\"}}")
+    if "artifact" in spec:
+        return str(spec["artifact"])
+    from tmscal.models.reference import find_run
+
+    try:
+        path = find_run(str(spec["run"]), out_root) / "artifacts" / "grnn.json"
+    except NotFoundError as exc:
+        raise NotFoundError(f"HETV plant option heat_map.run = {spec['run']!r}: {str(exc).split(': ', 1)[-1]} "
+                            "(or give the run directory's path)") from None
+    if not path.is_file():
+        raise NotFoundError(f"HETV plant option heat_map.run = {spec['run']!r}: the run has no artifacts/grnn.json "
+                            "(it is not a kind = \"grnn\" run)")
+    return str(path)
+
+
+def hetv_plant(params: dict | None = None, heat_map="bench") -> Model:
+    """The plant as the registry builds it (:func:`tmscal.plants.registry.plant_model`): :func:`hetv_model`
+    with ``heat_map`` resolved by :func:`resolve_heat_map` (``[plant.options] heat_map = {run = "hetv-grnn"}``)."""
+    return hetv_model(params, resolve_heat_map(heat_map))
+
+
 def fastest_eigenvalue(model: Model, p=None) -> float:
     """Largest ``|λ|`` of ``df/dx`` (1/s) at the fastest operating point: pumps and fans at full speed, hot, full load."""
     from tmscal.models.simulate import eigenvalues

@@ -177,3 +177,10 @@ def campaign(seed: int, b: dict, n: int = N_POINTS, noise: float = 1.0) -> tuple
     sigma = NOISE_SHARE * noise * (Q_true.max(axis=0) - Q_true.min(axis=0))
     Q = Q_true + sigma * rng.standard_normal(Q_true.shape)
     return E, Q, Q_true, sigma
+
+
+def noise_free(ds, E) -> np.ndarray:
+    """The map's own values at inputs ``E`` (n, 5) of a ``datasets make hetv-bench`` dataset
+    (its constants are in ``provenance["map_params"]``), shape (n, 5) in :data:`OUTPUTS` order."""
+    b = {k: v["value"] for k, v in ds.provenance["map_params"].items()}
+    return heat_array(E, b)

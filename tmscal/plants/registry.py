@@ -19,6 +19,7 @@ so listing the makers for ``--help`` stays cheap.
 from __future__ import annotations
 
 import importlib
+import inspect
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -31,9 +32,10 @@ PLANTS = {
     "bev": "tmscal.plants.bev:bev_model",
     "dyno": "tmscal.plants.dyno:dyno_model",
     "dyno_greybox": "tmscal.plants.dyno:greybox_model",
+    "hetv": "tmscal.plants.hetv:hetv_plant",
 }
 
-MAKER_MODULES = ("tmscal.plants.bev_maker", "tmscal.plants.dyno_maker")
+MAKER_MODULES = ("tmscal.plants.bev_maker", "tmscal.plants.dyno_maker", "tmscal.plants.hetv_maker")
 """Modules whose import registers a dataset maker (add yours here)."""
 
 RESERVED_OPTIONS = ("dataset", "jobs", "scheduler", "force", "store", "out", "quiet", "help")
@@ -49,13 +51,22 @@ def _resolve(target):
     return getattr(importlib.import_module(module), func)
 
 
-def plant_model(name: str, params: dict | None = None) -> Model:
-    """The plant ``name`` with parameters overridden by ``params``."""
+def plant_model(name: str, params: dict | None = None, options: dict | None = None) -> Model:
+    """The plant ``name`` with parameters overridden by ``params``; ``options`` (structure, not
+    numbers: which heat map, ...) go to the builders that take them as keywords."""
     try:
         target = PLANTS[name]
     except KeyError:
         raise ConfigError(f"unknown plant {name!r}; known plants: {', '.join(sorted(PLANTS))}") from None
-    return _resolve(target)(params)
+    build = _resolve(target)
+    if not options:
+        return build(params)
+    try:
+        inspect.signature(build).bind(params, **options)
+    except TypeError:
+        known = [k for k in inspect.signature(build).parameters][1:]
+        raise ConfigError(f"plant {name!r} does not take the options {sorted(options)} (it takes: {', '.join(known) or 'none'})") from None
+    return build(params, **options)
 
 
 # --- closed loops ---------------------------------------------------------------------------
@@ -75,11 +86,11 @@ class PlantDraw:
     extras: dict = field(default_factory=dict)
 
 
-PARAMETER_DRAWS = {"bev": "tmscal.plants.make:plant_draw"}
+PARAMETER_DRAWS = {"bev": "tmscal.plants.make:plant_draw", "hetv": "tmscal.plants.hetv_make:plant_draw"}
 """Plants whose parameters can be drawn as their dataset maker draws them: ``fn(seed, perturb) -> PlantDraw``.
 A closed loop's ``[plant] seed/perturb`` then plays the very plant ``datasets make PLANT --seed --perturb`` simulated."""
 
-CYCLE_LOADS = {"bev": "tmscal.plants.make:cycle_loads"}
+CYCLE_LOADS = {"bev": "tmscal.plants.make:cycle_loads", "hetv": "tmscal.plants.hetv_make:cycle_loads"}
 """Plants driven by a drive cycle: ``fn(draw, ambient, cycle=, duration_s=, shift=, aux_kW=) -> d (n_t, n_d)``,
 the plant's disturbances over the cycle, computed by the same code its dataset maker uses."""
 

@@ -152,8 +152,9 @@ def select_sigma(Z: np.ndarray, Y: np.ndarray, select: str, bounds=(1e-3, 1e3), 
     -------
     sigma : ndarray, shape (d,)
     info : dict
-        ``loo_mse`` (scaled), ``loo_mse_one`` (the best single σ's), ``n_evaluations``,
-        ``status`` (``"ok"`` or the optimiser's message), ``iterations``.
+        ``loo_mse`` (scaled), ``loo_mse_one`` and ``sigma_one`` (the best single σ), ``n_evaluations``,
+        ``status`` (``"ok"`` or the optimiser's message), ``iterations``, and the coarse scan
+        ``scan_sigma`` / ``scan_loo_mse``.
     """
     d = Z.shape[1]
     problem = LooProblem(Z, Y)
@@ -169,7 +170,8 @@ def select_sigma(Z: np.ndarray, Y: np.ndarray, select: str, bounds=(1e-3, 1e3), 
     res1 = minimize_scalar(one, bounds=(a, b), method="bounded", options={"xatol": 1e-4})
     ls1 = float(res1.x) if res1.fun <= values[i] else float(grid[i])
     loss1 = min(float(res1.fun), float(values[i]))
-    info = {"loo_mse_one": loss1, "status": "ok", "iterations": int(res1.nfev)}
+    info = {"loo_mse_one": loss1, "sigma_one": float(np.exp(ls1)), "status": "ok", "iterations": int(res1.nfev),
+            "scan_sigma": np.exp(grid).tolist(), "scan_loo_mse": [float(v) for v in values]}
     if select == "one":
         info.update(loo_mse=loss1, n_evaluations=problem.evaluations)
         return np.full(d, np.exp(ls1)), info
