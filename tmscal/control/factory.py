@@ -114,6 +114,13 @@ class ErrorSpec(Section):
     weight: float = 1.0
 
 
+class SubsystemSpec(Section):
+    """A subsystem of the MPC's tracking cost: these errors move with these inputs only (the seed's (S21)-(S23))."""
+
+    errors: list[str]
+    inputs: list[str]
+
+
 class MPCSpec(PredictiveSpec):
     type: Literal["mpc"]
     prediction_steps: int = Field(default=50, ge=1)
@@ -125,6 +132,7 @@ class MPCSpec(PredictiveSpec):
     qp_settings: dict = Field(default_factory=dict)
     errors: list[ErrorSpec] = Field(default_factory=list)
     terminal_s: float = Field(default=0.0, ge=0)
+    subsystems: list[SubsystemSpec] = Field(default_factory=list)
 
 
 class NMPCSpec(PredictiveSpec):
@@ -177,6 +185,7 @@ def _mpc(name, spec: MPCSpec, objective, modes):
 
     c = MPC(objective, spec.prediction_steps, spec.control_steps, modes,
             errors=[LinearError(**e.model_dump()) for e in spec.errors], move_weight=spec.move_weight,
+            subsystems=[(s.errors, s.inputs) for s in spec.subsystems],
             rate_limits=spec.rate_limits, limits=spec.limits, slack_weight=spec.slack_weight,
             discretisation=spec.discretisation, relinearise_s=spec.relinearise_s, qp_solver=spec.qp_solver,
             qp_settings=spec.qp_settings, terminal_s=spec.terminal_s, **_common(spec))

@@ -20,16 +20,21 @@ seed's (S31) leaves out. The cost, over inputs normalised to [0, 1] by their phy
 
     J = Σ_i Σ_e w_e (g_e (E_e y_i − r_{e,i}))² + Σ_i h Σ_j p_j y_{j,i} + Σ_l ‖ΔŨ_l‖²_R + ρ₂ ε² + ρ₁ ε
 
-with **errors** ``e`` that are any linear maps of the outputs with a gain and a reference (the seed's
-weighted errors (S24)-(S27) are such maps: ``K_1·(T_high,target − T_high,out)``,
-``K_3·((T_out − T_in) − ΔT_target)``; the simple case tracks one output), per-error weights,
+with **errors** ``e`` that are any linear maps of the outputs and the normalised inputs with a gain and a
+reference (the seed's weighted errors (S24)-(S27) are such maps: ``K_1·(T_high,target − T_high,out)``,
+``K_3·((T_out − T_in) − ΔT_target)``; an input term weighs the input's level, as the seed's ``Q`` over
+its augmented states ``[ΔT…, u(k−1)]`` (S21)-(S23) does; the simple case tracks one output), per-error weights,
 prices ``p_j`` on power outputs (linearised), and one slack ``ε ≥ 0`` softening every output
 limit ``lo − ε·s ≤ y_i ≤ hi + ε·s`` (``s`` the limit's scale). Subject to the input box and the
 rate bounds ``|Δu| ≤ Δu_max``. It is a dense QP in ``N_c·n_u + 1`` unknowns, solved by
 DAQP (dual active set, warm-started from the last active set), OSQP or qpOASES (through CasADi):
 see :data:`QP_SOLVERS` and ``benchmarks/bench_mpc.py`` for the measured choice. A model of
 several subsystems (e.g. three cooling circuits) is one model with all their states: the QP is
-then one stacked problem, separable where the subsystems do not interact.
+then one stacked problem, separable where the subsystems do not interact. ``subsystems`` makes
+them not interact in the tracking cost, as the seed's three augmented systems (S21)-(S23) do
+(each driven by its own actuator's increment only): an error of a subsystem is predicted to
+move with that subsystem's inputs only (the other inputs' moves are left out of its rows of
+``G``; the free response and the output limits keep the whole model).
 
 The linearisation is held (``relinearise_s = 0``) or renewed every ``relinearise_s`` seconds at the
 current estimate, input and disturbance. A failed QP lets the previous plan, shifted, act (counted).
@@ -63,7 +68,8 @@ class LinearError:
     """A tracked error: ``z = gain · (Σ_j coefficients[j]·y_j − reference)``, weighted ``weight·z²``.
 
     ``reference`` is a number, or the name of a cycle reference (``ref``); ``coefficients`` map
-    output names to numbers.
+    output names, or input names, to numbers. An input enters normalised to [0, 1] over its
+    range, at the step's input (``u_{i−1}`` beside ``y_i``, the seed's ``u(k−1)`` in ``ξ(k)``).
     """
 
     name: str
@@ -273,7 +279,10 @@ class MPC(PredictiveController):
         ``N_c`` (≤ ``N_p``); the moves are zero from ``N_c`` on.
     modes : list of Mode, optional
     errors : list of LinearError, optional
-        Further tracked errors (linear maps of outputs, gains, references), e.g. the seed's.
+        Further tracked errors (linear maps of outputs and inputs, gains, references), e.g. the seed's.
+    subsystems : list of (list of str, list of str), optional
+        ``(errors, inputs)`` per subsystem: those errors are predicted to move with those inputs'
+        increments only (the seed's three augmented systems); errors in no subsystem see every input.
     move_weight : float or dict
         ``R`` per normalised input (one number, or per input name).
     rate_limits : dict, optional
@@ -296,7 +305,8 @@ class MPC(PredictiveController):
     name = "mpc"
 
     def __init__(self, objective: Objective, prediction_steps: int, control_steps: int, modes: list[Mode] | None = None, *,
-                 errors: list[LinearError] | None = None, move_weight=1.0, rate_limits: dict | None = None,
+                 errors: list[LinearError] | None = None, subsystems: list | None = None,
+                 move_weight=1.0, rate_limits: dict | None = None,
                  limits: dict | None = None, slack_weight=(100.0, 1000.0), discretisation: str = "zoh",
                  relinearise_s: float = 0.0, qp_solver: str = "daqp", qp_settings: dict | None = None,
                  input_scale: dict | None = None, terminal_s: float = 0.0, preview: bool = True, estimator: str = "measured",
@@ -306,6 +316,7 @@ class MPC(PredictiveController):
         self.prediction_steps = int(prediction_steps)
         self.control_steps = int(control_steps)
         self.errors = list(errors or [])
+        self.subsystems = [(list(e), list(u)) for e, u in (subsystems or [])]
         self.move_weight = move_weight
         self.rate_limits = dict(rate_limits or {})
         self.limits = dict(limits or {})
@@ -337,9 +348,10 @@ class MPC(PredictiveController):
         errors = [LinearError(n, {n: 1.0}, n, 1.0, w) for n, w in self.objective.track.items()] + self.errors
         names = m.output_names
         for e in errors:
-            bad = [n for n in e.coefficients if n not in names]
+            bad = [n for n in e.coefficients if n not in names and n not in m.input_names]
             if bad:
-                raise ConfigError(f"{where}: error {e.name!r} names outputs {bad} the model does not have ({names})")
+                raise ConfigError(f"{where}: error {e.name!r} names {bad}, neither outputs ({names}) nor inputs "
+                                  f"({m.input_names}) of the model")
             if isinstance(e.reference, str) and e.reference not in sig.references:
                 raise ConfigError(f"{where}: error {e.name!r} follows reference {e.reference!r}; the cycle has {sig.references}")
         bad = [n for n in self.limits if n not in names]
@@ -349,10 +361,14 @@ class MPC(PredictiveController):
                if n not in m.input_names]
         if bad:
             raise ConfigError(f"{where}: rate_limits / move_weight name {bad}, not inputs of the model ({m.input_names})")
-        used = list(dict.fromkeys([n for e in errors for n in e.coefficients] + list(self.objective.energy) + list(self.limits)))
+        used = list(dict.fromkeys([n for e in errors for n in e.coefficients if n in names] + list(self.objective.energy)
+                                  + list(self.limits)))
         rows = np.array([names.index(n) for n in used], dtype=int)
-        # error maps over the selected outputs
+        # error maps over the selected outputs and over the normalised inputs
         E = np.array([[e.coefficients.get(n, 0.0) for n in used] for e in errors], dtype=float).reshape(len(errors), len(used))
+        Eu = np.array([[e.coefficients.get(n, 0.0) if n not in names else 0.0 for n in m.input_names] for e in errors],
+                      dtype=float).reshape(len(errors), m.nu)
+        mask = self._subsystem_mask([e.name for e in errors], m.input_names, where)
         gains = np.array([e.gain for e in errors], dtype=float)
         weights = np.array([e.weight for e in errors], dtype=float)
         ref_kind = [("ref", sig.references.index(e.reference)) if isinstance(e.reference, str) else ("const", float(e.reference))
@@ -373,11 +389,27 @@ class MPC(PredictiveController):
         R = np.array([mw.get(n, 0.0) for n in m.input_names]) if isinstance(mw, dict) else np.full(m.nu, float(mw))
         rate = np.array([self.rate_limits.get(n, np.inf) for n in m.input_names]) / span
         mqp = _ModeQP(qp=qp_solver(self.qp_solver, self.qp_settings))
-        mqp.info = dict(rows=rows, used=used, E=E, gains=gains, weights=weights, ref_kind=ref_kind, price=price, lims=lims,
-                        span=span, u_base=base, R=R, rate=rate)
+        mqp.info = dict(rows=rows, used=used, E=E, Eu=Eu, mask=mask, gains=gains, weights=weights, ref_kind=ref_kind,
+                        price=price, lims=lims, span=span, u_base=base, R=R, rate=rate)
         if not hasattr(self, "mqp_"):
             self.mqp_ = {}
         self.mqp_[index] = mqp
+
+    def _subsystem_mask(self, errors: list, inputs: list, where: str) -> np.ndarray:
+        """``(n_e, n_u)``: 1 where error ``e``'s prediction moves with input ``j``'s increments."""
+        mask = np.ones((len(errors), len(inputs)))
+        seen = set()
+        for k, (errs, ins) in enumerate(self.subsystems):
+            bad = [e for e in errs if e not in errors] + [u for u in ins if u not in inputs]
+            if bad:
+                raise ConfigError(f"{where}: subsystem {k} names {bad}, not among the errors {errors} or inputs {inputs}")
+            twice = seen & set(errs)
+            if twice:
+                raise ConfigError(f"{where}: errors {sorted(twice)} are in more than one subsystem")
+            seen |= set(errs)
+            for e in errs:
+                mask[errors.index(e)] = [1.0 if u in ins else 0.0 for u in inputs]
+        return mask
 
     # -- the solve ------------------------------------------------------------------------------------
     def _linearise(self, index, x0, u_prev, d0, k):
@@ -396,13 +428,14 @@ class MPC(PredictiveController):
         Ebig = np.kron(np.eye(Np), info["E"] * info["gains"][:, None])  # (Np·n_e, Np·n_s)
         W = np.tile(info["weights"], Np) * self.dt_
         W[-len(info["weights"]):] += info["weights"] * self.terminal_s  # the error held over a tail after the horizon
-        GE = Ebig @ Gs
+        Eubig = np.kron(np.eye(Np), info["Eu"] * info["gains"][:, None])  # (Np·n_e, Np·n_u), normalised inputs
+        GE = (Ebig @ Gs + Eubig @ mqp.pred.T) * np.tile(info["mask"], (Np, Nc))
         n_v = Nc * nu + 1
         H = np.zeros((n_v, n_v))
         H[:-1, :-1] = 2 * (GE.T @ (W[:, None] * GE) + np.diag(np.tile(info["R"], Nc)))
         H[-1, -1] = 2 * self.slack_weight[1]
         H[:-1, :-1] += 1e-9 * np.eye(n_v - 1)
-        info.update(Ebig=Ebig, W=W, GE=GE, Gs=Gs, price_big=np.tile(info["price"], Np) * self.dt_)
+        info.update(Ebig=Ebig, Eubig=Eubig, W=W, GE=GE, Gs=Gs, price_big=np.tile(info["price"], Np) * self.dt_)
         # constraints: input box over the control horizon, soft output limits over the prediction horizon
         Tc = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(nu))
         rows_A, lo_rows = [np.hstack([Tc, np.zeros((Nc * nu, 1))])], []
@@ -430,13 +463,14 @@ class MPC(PredictiveController):
                                                              "the linearised model's prediction over the horizon blows up")
         steps = np.minimum(np.arange(1, Np + 1), len(r) - 1)
         rr = np.column_stack([np.full(Np, val) if kind == "const" else r[steps, val] for kind, val in info["ref_kind"]])
-        Ef = info["Ebig"] @ Yf - (rr * info["gains"][None, :]).ravel()
+        up_n = (u_prev - info["u_base"]) / info["span"]
+        Ef = info["Ebig"] @ Yf + info["Eubig"] @ np.tile(up_n, Np) - (rr * info["gains"][None, :]).ravel()
         f = np.zeros(Nc * nu + 1)
         f[:-1] = 2 * info["GE"].T @ (info["W"] * Ef) + info["Gs"].T @ info["price_big"]
         f[-1] = self.slack_weight[0]
         const = float(Ef @ (info["W"] * Ef) + info["price_big"] @ Yf)
         span, base = info["span"], info["u_base"]
-        lo_n, hi_n, up_n = (mode.u_lower - base) / span, (mode.u_upper - base) / span, (u_prev - base) / span
+        lo_n, hi_n = (mode.u_lower - base) / span, (mode.u_upper - base) / span
         rate = info["rate"]
         lb, ub = np.r_[np.tile(-rate, Nc), 0.0], np.r_[np.tile(rate, Nc), BIG]
         # the input box over the control horizon, in moves from the previous input; a previous input
@@ -484,6 +518,7 @@ class MPC(PredictiveController):
             "slack_weight": list(self.slack_weight),
             "terminal_s": self.terminal_s,
             "errors": [vars(e) for e in self.errors],
+            "subsystems": [{"errors": e, "inputs": u} for e, u in self.subsystems],
             "qp_ms_median": float(np.median(qp)) if qp.size else None,
             "qp_ms_p99": float(np.percentile(qp, 99)) if qp.size else None,
         }
