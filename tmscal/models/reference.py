@@ -24,7 +24,6 @@ and its provenance (run, recipe, dataset and artifact, with hashes).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from tmscal.errors import ConfigError, NotFoundError
-from tmscal.models.protocol import Model, valid_name
+from tmscal.models.protocol import Model
 from tmscal.recipes import Section
 
 ACTUATOR_SUFFIX = "_act"
@@ -229,8 +228,7 @@ def resolve_model(ref: ModelRef, *, out_root: str | os.PathLike = "reports", sto
 
     model = load_model(artifact, commands=ref.commands)
     stem = run_dir.parent.name if run_dir is not None and ref.run is not None else artifact.stem
-    label = "_".join(x for x in (stem, ref.candidate if ref.run is not None else None, configuration) if x)
-    model.name = valid_name(label)
+    model.name = ":".join(x for x in (stem, ref.candidate if ref.run is not None else None, configuration) if x)
     out = ResolvedModel(model, ref, source, configuration, configurations, artifact=artifact, run_dir=run_dir)
     out.provenance = {"source": source, "artifact": str(artifact), "artifact_sha256": _sha256(artifact),
                       "configuration": configuration, "candidate": ref.candidate, "commands": ref.commands}
@@ -279,10 +277,9 @@ def make_command(stem: str, out_root: str | os.PathLike = "reports") -> str:
 
 
 def _summary(run_dir: Path) -> dict:
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"run {run_dir}: cannot read summary.json ({exc})") from None
+    from tmscal.runs import load_summary
+
+    summary = load_summary(run_dir)  # checked key by key: an ArtifactError names what is wrong
     if summary.get("status") == "error":
         raise ConfigError(f"run {run_dir} ended in error ({summary.get('message', '')}); it holds no model to use")
     return summary
