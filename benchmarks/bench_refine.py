@@ -8,7 +8,7 @@ cases and five held-out cases of 1800 s at 1 s, 0.05 K measurement noise.
 
 Side by side (each in its own process, peak RSS from ``getrusage``):
 
-* ``ours``: :func:`tmscal.identify.refine.refine` (CasADi forward sensitivities built once
+* ``ours``: :func:`tmscal.identify.sindy.refine.refine` (CasADi forward sensitivities built once
   for one segment, mapped over the segments, exact Jacobian into least_squares);
 * ``fd``: the same residuals and least_squares with scipy's finite-difference Jacobian
   (``jac="2-point"``), the usual way without CasADi;
@@ -31,9 +31,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tmscal.identify import estimate as E
-from tmscal.identify import refine as R
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.terms import advection, inverse, joule, library, polynomial, ram_air, valve_advection
+from tmscal.identify.sindy import refine as R
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.terms import advection, inverse, joule, library, polynomial, ram_air, valve_advection
 from tmscal.models.protocol import Signal
 from tmscal.models.simulate import simulate, step_function
 

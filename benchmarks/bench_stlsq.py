@@ -11,8 +11,8 @@ term of two states (it correlates with the squares, E[z²] = 1; unbiased to abou
 ``truth support`` reads False on both sides alike; ``--alpha 1e-5`` recovers exactly Ξ's support.
 
 pysindy: ``SINDy(PolynomialLibrary(2), STLSQ(threshold=λ, alpha=α, normalize_columns=True))``
-fitted on ``x``, ``u`` and the given ``x_dot``. Ours: :func:`tmscal.identify.gram.gram_from_library`
-(Θ built and summed 32768 rows at a time, never held) and :func:`tmscal.identify.gram.fit_gram`.
+fitted on ``x``, ``u`` and the given ``x_dot``. Ours: :func:`tmscal.identify.sindy.gram.gram_from_library`
+(Θ built and summed 32768 rows at a time, never held) and :func:`tmscal.identify.sindy.gram.fit_gram`.
 Both sides start from the same prebuilt arrays ``z`` and ``x_dot`` (made before the clock starts,
 identical in every process); both times include building the library terms (ours: the chunked
 Gram accumulation, reported apart as ``gram s``, then ``fit s`` for the STLSQ iterations and
@@ -66,7 +66,7 @@ def true_coefficients() -> np.ndarray:
 
 def make_data(n_rows: int) -> tuple[np.ndarray, np.ndarray]:
     """``z`` (n_rows, 24) and ``x_dot`` (n_rows, 18), the same rows in every process."""
-    from tmscal.identify.gram import polynomial_terms
+    from tmscal.identify.sindy.gram import polynomial_terms
 
     coef = true_coefficients()
     z = np.empty((n_rows, N_STATES + N_INPUTS))
@@ -94,7 +94,7 @@ def worker(kind: str, n_rows: int, alpha: float, out: Path) -> None:
     """Fit once and save the coefficients, wall time and memory to ``out`` (.npz)."""
     import pysindy as ps
 
-    from tmscal.identify.gram import fit_gram, gram_from_library
+    from tmscal.identify.sindy.gram import fit_gram, gram_from_library
 
     z, x_dot = make_data(n_rows)
     threshold = LAMBDA_PER_SQRT_N * np.sqrt(n_rows)

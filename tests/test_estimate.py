@@ -67,7 +67,7 @@ def test_intervals_cover_the_truth_and_match_a_direct_least_squares_fit():
     assert np.all(np.abs(res.p - TRUE) < 2.5 * ci), (res.p, ci)
     assert np.all(ci < 0.1 * TRUE)
     # the same problem through scipy alone: simulate each segment, finite-difference Jacobian
-    m, n_seg, L = plant(), len(res.segments), res.segment_samples
+    m, L = plant(), res.segment_samples
 
     def resid(q):
         r = []

@@ -11,7 +11,7 @@ from sklearn.linear_model import Lasso
 
 from _lorenz import lorenz_trajectory
 from tmscal.errors import ConfigError, DataError
-from tmscal.identify.gram import (
+from tmscal.identify.sindy.gram import (
     Gram,
     GramSTLSQ,
     accumulate_gram,

@@ -15,8 +15,8 @@ from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
 from tmscal.identify import evaluate as E
 from tmscal.identify.pieces import Piece, Roles
-from tmscal.identify.sindy import identify
-from tmscal.identify.sindy_recipe import SindyRecipe
+from tmscal.identify.sindy.pipeline import identify
+from tmscal.identify.sindy.recipe import SindyRecipe
 
 
 def _save(root, name, t, columns: dict, units: dict, roles: dict, dt=1.0):

@@ -6,8 +6,8 @@ import pytest
 
 from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
-from tmscal.identify.sindy import identify, metrics
-from tmscal.identify.sindy_recipe import SindyRecipe
+from tmscal.identify.sindy.pipeline import identify, metrics
+from tmscal.identify.sindy.recipe import SindyRecipe
 from tmscal.signals.lags import first_order_lag
 
 

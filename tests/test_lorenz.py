@@ -13,7 +13,7 @@ import pysindy as ps
 import pytest
 
 from _lorenz import TRUE_COEF, lorenz_trajectory
-from tmscal.identify.gram import GramSTLSQ, fit_gram, gram_from_library
+from tmscal.identify.sindy.gram import GramSTLSQ, fit_gram, gram_from_library
 from tmscal.signals.derivatives import differentiate
 
 LAMBDA, ALPHA = 50.0, 1e-8

@@ -17,9 +17,9 @@ import pytest
 
 from tmscal.errors import ConfigError
 from tmscal.identify.estimate import Case, jacobian_bytes, sample_segments
-from tmscal.identify.refine import check_stability, refine
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.terms import advection, library, polynomial, ram_air
+from tmscal.identify.sindy.refine import check_stability, refine
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.terms import advection, library, polynomial, ram_air
 from tmscal.models.protocol import Signal
 from tmscal.models.simulate import simulate
 

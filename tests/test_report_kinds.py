@@ -11,10 +11,9 @@ import pytest
 
 from browser import assert_renders_cleanly
 from tmscal.cli.main import run
-from tmscal.cli.quickstart import INGESTS
 from tmscal.paths import repo_root
 
-HEATING = next(i for i in INGESTS if i[0] == "daisy-heating")
+HEATING = ("daisy-heating", ["data/real/daisy-99-001-heating-system.dat"], "data/real/daisy-heating.toml")
 
 
 @pytest.fixture(scope="module")

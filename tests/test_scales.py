@@ -6,8 +6,8 @@ import pytest
 
 from tmscal.identify import scales as SC
 from tmscal.identify.pieces import Piece, Roles
-from tmscal.identify.sindy import resolve_auto
-from tmscal.identify.sindy_recipe import SindyRecipe
+from tmscal.identify.sindy.pipeline import resolve_auto
+from tmscal.identify.sindy.recipe import SindyRecipe
 
 
 def lag_piece(dt: float, tau: float, n: int, seed: int = 0) -> Piece:

@@ -8,8 +8,8 @@ import pysindy as ps
 import pytest
 
 from tmscal.errors import ArtifactError, ConfigError
-from tmscal.identify.sindy_model import SindyModel, default_bounds
-from tmscal.identify.terms import Library, advection, as_pysindy_library, inverse, joule, library, polynomial, ram_air
+from tmscal.identify.sindy.model import SindyModel, default_bounds
+from tmscal.identify.sindy.terms import Library, advection, as_pysindy_library, inverse, joule, library, polynomial, ram_air
 from tmscal.models.artifacts import load_model
 from tmscal.models.protocol import Signal
 from tmscal.signals.scaling import ChannelRescale

@@ -15,9 +15,9 @@ from browser import assert_renders_cleanly
 from tmscal.cli.main import run
 from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
-from tmscal.identify.sindy import Option, headline, identify, pick
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.sindy_recipe import SindyRecipe
+from tmscal.identify.sindy.pipeline import Option, headline, identify, pick
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.recipe import SindyRecipe
 from tmscal.recipes import load_recipe
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"

@@ -10,11 +10,11 @@ from scipy import optimize
 
 from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
-from tmscal.identify import terms as T
-from tmscal.identify.sindy import headline, identify
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.sindy_recipe import SindyRecipe
-from tmscal.identify.stability import constrain_row, log_norm, lsi, row_log_norm
+from tmscal.identify.sindy import terms as T
+from tmscal.identify.sindy.pipeline import headline, identify
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.recipe import SindyRecipe
+from tmscal.identify.sindy.stability import constrain_row, log_norm, lsi, row_log_norm
 from tmscal.signals.scaling import ChannelRescale
 
 
@@ -154,13 +154,14 @@ def test_contraction_makes_a_noisy_degree2_fit_non_expansive(two_masses):
 
 
 def test_report_tables_the_constraints(two_masses):
-    from tmscal.identify.sindy_report import document
+    from tmscal.identify.runner import document
+    from tmscal.identify.sindy.pipeline import SINDY
 
-    sections = {s.title: s for s in document(two_masses[True]).sections}
+    sections = {s.title: s for s in document(SINDY, two_masses[True]).sections}
     table = sections["Contraction constraints"].tables[0]
     assert table.columns[3:5] == ["T_a", "T_b"]
     row = next(r for r in table.rows if r[1] == "0.0005")
     before, after = (float(v) for v in row[3].split(" → "))
     assert before == pytest.approx(0.174, abs=5e-4) and after < 1e-9  # T_a's row: 0.174 1/s before
     assert row[6] == "constrained, feasible"
-    assert "Contraction constraints" not in {s.title for s in document(two_masses[False]).sections}
+    assert "Contraction constraints" not in {s.title for s in document(SINDY, two_masses[False]).sections}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tmscal.errors import ConfigError, DataError
-from tmscal.identify.structure import (
+from tmscal.identify.sindy.structure import (
     LinearRelation,
     correlation_matrix,
     find_linear_relations,

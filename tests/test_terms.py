@@ -8,7 +8,7 @@ import pysindy as ps
 import pytest
 
 from tmscal.errors import ArtifactError, ConfigError, DataError
-from tmscal.identify.terms import (
+from tmscal.identify.sindy.terms import (
     Diff,
     Exchange,
     Inverse,

@@ -49,7 +49,7 @@ class Piece:
         Time derivatives of the filtered states.
     u : ndarray, shape (n, n_u)
         The inputs the model reads: the commands, or their actuator lags
-        (:mod:`tmscal.identify.input_lags`), then ``u_cmd`` holds the commands.
+        (:mod:`tmscal.identify.sindy.input_lags`), then ``u_cmd`` holds the commands.
     d : ndarray, shape (n, n_d)
     y_raw, y : ndarray, shape (n, n_y)
         Measured and filtered algebraic outputs.

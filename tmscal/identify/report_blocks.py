@@ -17,10 +17,13 @@ TRAJECTORY_CHANNELS = 4
 """States plotted per trajectory figure (then up to two outputs and four inputs or disturbances)."""
 
 
-def headline(doc: Document, what: str, size: str, test: E.SetErrors, units: dict, baselines: dict, notes=()) -> None:
-    """The first section: what the model is, its size, its free-run error per channel on test
-    against the best simple baseline, and the verdict (the acceptance and warnings above)."""
-    s = doc.section("Headline", what, size, *notes)
+def headline(doc: Document, description: tuple, test: E.SetErrors, units: dict, baselines: dict) -> None:
+    """The first section: what the model is and its size (``description``: the kind's
+    ``(what, size, notes)``), its free-run error per channel on test against the best simple
+    baseline, and where the verdict is (the status, acceptance and warnings at the top)."""
+    what, size, notes = description
+    s = doc.section("Headline", what, size, *notes,
+                    "Pass or fail: the status and acceptance at the top of the page; every warning is listed there.")
     rows = []
     for c in test.channels:
         base = baselines.get(c, {})
@@ -37,6 +40,22 @@ def headline(doc: Document, what: str, size: str, test: E.SetErrors, units: dict
              "inputs and disturbances). NRMSE is the RMSE over the measured range; SMAPE only for a channel that keeps "
              "its sign (temperatures in K).",
     ))
+
+
+def ladder(doc: Document, rows: list, states: list, units: dict) -> None:
+    """The ladder of structures: each rung's overrides, status, size and validation errors."""
+    s = doc.section("Ladder of structures", "Each structure is this recipe with the overrides shown, fitted and selected "
+                    "on validation; the one of least validation score (no divergence first) is fitted again and tested.")
+    out = []
+    for r in rows:
+        vr = r.get("validation_sim_rmse", {})
+        out.append([("▶ " if r.get("selected") else "") + r["name"], "; ".join(f"{k}={v}" for k, v in r["set"].items()),
+                    r["status"] if r["status"] == "fitted" else f"{r['status']}: {r.get('message', '')}",
+                    r.get("n_active_terms"), r.get("stage"), r.get("n_diverged_validation"), r.get("validation_score"),
+                    *[vr.get(c) for c in states]])
+    s.tables.append(Table("Structures tried (validation)", ["structure", "overrides", "status", "terms", "stage",
+                                                            "diverged", "score", *[f"{c} RMSE [{units[c]}]" for c in states]], out,
+                          note="score: the mean over states of the pooled validation RMSE over the state's training spread."))
 
 
 def sets(doc: Document, sets_: dict, units: dict, notes=()) -> None:

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from tmscal.errors import ConfigError
-from tmscal.identify.gram import accumulate_gram
+from tmscal.identify.sindy.gram import accumulate_gram
 from tmscal.identify.pieces import Piece
-from tmscal.identify.sparse_fit import FitSetup, model_of, output_regression, state_regression
+from tmscal.identify.sindy.sparse_fit import FitSetup, model_of, output_regression, state_regression
 from tmscal.models.simulate import simulate
 from tmscal.progress import of
 from tmscal.signals.lags import first_order_lag

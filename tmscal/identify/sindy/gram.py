@@ -89,7 +89,7 @@ class SparseFit(SolveResult):
         units of ``coef`` (pysindy's ``history_``). Empty for LASSO.
     constraints : list of ConstrainedRow or None
         Per target, its refit under contraction constraints (None: an empty equation); empty
-        when the fit was not constrained (:mod:`tmscal.identify.stability`).
+        when the fit was not constrained (:mod:`tmscal.identify.sindy.stability`).
     """
 
     coef: np.ndarray

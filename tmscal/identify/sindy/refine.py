@@ -20,7 +20,7 @@ import numpy as np
 from tmscal import metrics
 from tmscal.errors import ConfigError
 from tmscal.identify.estimate import Case, EstimateResult, estimate
-from tmscal.identify.sindy_model import SindyModel
+from tmscal.identify.sindy.model import SindyModel
 from tmscal.models.protocol import Model
 from tmscal.models.simulate import SimulationResult, simulate
 from tmscal.progress import Progress

@@ -1,7 +1,7 @@
 """The sparse regressions of the pipeline: algebraic outputs, then state derivatives, one model per λ.
 
 Both regressions work from the Gram ``ΘᵀΘ`` accumulated piece by piece
-(:mod:`tmscal.identify.gram`), so Θ is never held whole. The state library reads the outputs
+(:mod:`tmscal.identify.sindy.gram`), so Θ is never held whole. The state library reads the outputs
 as the *output equations predict them* (noise-free, and exactly what the model sees in free
 run), not as measured.
 """
@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tmscal.errors import ConfigError
-from tmscal.identify import terms as T
-from tmscal.identify.gram import Gram, SparseFit, accumulate_gram, lasso_gram, stlsq_sweep
+from tmscal.identify.sindy import terms as T
+from tmscal.identify.sindy.gram import Gram, SparseFit, accumulate_gram, lasso_gram, stlsq_sweep
 from tmscal.identify.pieces import Piece, Roles
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.stability import constrain_row
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.stability import constrain_row
 from tmscal.identify.summary import is_flow, is_temperature, quantity
 from tmscal.models.protocol import Signal
 from tmscal.signals.scaling import ChannelRescale
@@ -260,7 +260,7 @@ def contraction_for(setup: FitSetup, pieces: list[Piece], out_coef: np.ndarray) 
 
 @dataclass
 class Contraction:
-    """The contraction constraints (:mod:`tmscal.identify.stability`) of one training set's state
+    """The contraction constraints (:mod:`tmscal.identify.sindy.stability`) of one training set's state
     equations: its state-regression Gram, the term Jacobians at sampled points, the norm."""
 
     setup: FitSetup

@@ -1,5 +1,9 @@
 """The ``kind = "sindy"`` recipe of ``tmscal identify``: every step of the pipeline, selectable.
 
+The sections every identify kind has (``[filter]``, ``[derivatives]``, ``[split]``,
+``[evaluate]``, ``[[ladder]]``, ``[[compare]]``) come from :class:`~tmscal.identify.spec.IdentifyRecipe`;
+the rest are SINDy's own.
+
 Sections (all optional except what the dataset cannot supply)::
 
     kind = "sindy"
@@ -33,31 +37,13 @@ convention, which scales with √N) and is reported beside ``c``.
 
 from __future__ import annotations
 
-import copy
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from tmscal.recipes import Recipe, Section, register
-
-
-AUTO = Literal["auto"]
-"""A setting read from the data's scales (:mod:`tmscal.identify.scales`)."""
-
-
-class FilterSpec(Section):
-    kind: Literal["none", "forward", "centred"] = "none"
-    window: int | AUTO = Field(default=1, description="samples averaged, or \"auto\": about a tenth of the fastest time constant")
-    channels: list[str] | None = Field(default=None, description="default: states and outputs")
-
-    @model_validator(mode="after")
-    def _odd_centred(self):
-        if self.window != "auto" and self.window < 1:
-            raise ValueError(f"filter.window must be >= 1 or \"auto\", got {self.window}")
-        if self.kind == "centred" and self.window != "auto" and self.window % 2 == 0:
-            raise ValueError(f"a centred moving average needs an odd window, got {self.window}")
-        return self
+from tmscal.identify.spec import AUTO, IdentifyRecipe
+from tmscal.recipes import Section
 
 
 class RescaleSpec(Section):
@@ -79,11 +65,6 @@ class ScalingSpec(Section):
     rescale: dict[str, RescaleSpec] = Field(default_factory=dict)
     normalize_columns: bool = True
     normalize_targets: bool = True
-
-
-class DerivativeSpec(Section):
-    method: Literal["central", "smoothed_fd", "spline", "spectral"] = "central"
-    options: dict[str, Any] = Field(default_factory=dict)
 
 
 class InverseSpec(Section):
@@ -151,7 +132,7 @@ class StabilitySpec(Section):
     contraction: bool = Field(
         default=False,
         description="refit each state equation on its sparse support so that the Jacobian's row log norm "
-                    "J_ii + sum_j (s_j/s_i)|J_ij| stays <= margin at sampled training points (tmscal.identify.stability)",
+                    "J_ii + sum_j (s_j/s_i)|J_ij| stays <= margin at sampled training points (tmscal.identify.sindy.stability)",
     )
     margin: float = Field(default=0.0, description="largest row log norm allowed (1/s); 0: non-expansive")
     weights: Literal["equal", "std"] = Field(
@@ -160,23 +141,6 @@ class StabilitySpec(Section):
     )
     points: int = Field(default=4000, ge=1, description="training samples the constraints are imposed at")
     max_rounds: int = Field(default=60, ge=1, description="cutting-plane rounds per state equation")
-
-
-class SplitSpec(Section):
-    by: Literal["case", "time"] = "case"
-    fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    stratify: list[str] = Field(default_factory=lambda: ["configuration", "climate"])
-    subset: int | None = Field(default=None, ge=3, description="use only this many cases, spread over the stratify groups "
-                                                              "(a quick run on part of a large dataset)")
-    refit: bool = Field(default=True, description="after selection on validation, fit the chosen structure (λ, stage, "
-                                                    "lags) again on train + validation; test stays untouched")
-
-    @field_validator("fractions")
-    @classmethod
-    def _sum_one(cls, v):
-        if any(f <= 0 for f in v) or abs(sum(v) - 1) > 1e-9:
-            raise ValueError(f"split fractions must be three positive numbers summing to 1, got {list(v)}")
-        return v
 
 
 class RefineSpec(Section):
@@ -252,56 +216,13 @@ class StructureSpec(Section):
     reduce_threshold: float = Field(default=0.98, gt=0, le=1)
 
 
-class CompareSpec(Section):
-    name: str
-    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
-
-
-class EvaluateSpec(Section):
-    datasets: list[str] = Field(default_factory=list, description="other datasets to free-run the final model on")
-    initial_state: Literal["filtered", "raw"] = Field(
-        default="filtered", description="where every free run starts: the piece's first filtered sample, or its first raw one")
-
-
-class LadderSpec(Section):
-    name: str
-    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
-
-
-@register("sindy", "identify")
-class SindyRecipe(Recipe):
-    filter: FilterSpec = Field(default_factory=FilterSpec)
+class SindyRecipe(IdentifyRecipe):
     scaling: ScalingSpec = Field(default_factory=ScalingSpec)
-    derivatives: DerivativeSpec = Field(default_factory=DerivativeSpec)
     library: LibrarySpec = Field(default_factory=LibrarySpec)
     output_library: LibrarySpec = Field(default_factory=lambda: LibrarySpec(degree=1))
     optimizer: OptimizerSpec = Field(default_factory=OptimizerSpec)
-    split: SplitSpec = Field(default_factory=SplitSpec)
     refine: RefineSpec = Field(default_factory=RefineSpec)
     input_lags: InputLagsSpec = Field(default_factory=InputLagsSpec)
     stability: StabilitySpec = Field(default_factory=StabilitySpec)
     models: ModelsSpec = Field(default_factory=ModelsSpec)
     structure: StructureSpec = Field(default_factory=StructureSpec)
-    compare: list[CompareSpec] = Field(default_factory=list)
-    evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
-    ladder: list[LadderSpec] = Field(default_factory=list, description="structures tried, the best on validation wins")
-
-    @model_validator(mode="after")
-    def _variants_valid(self):
-        """Every ``[[ladder]]`` and ``[[compare]]`` variant is a valid recipe (a typo fails here, not mid-run)."""
-        if not (self.ladder or self.compare):
-            return self
-        from tmscal.recipes import set_dotted
-
-        base = self.model_dump(mode="json", exclude={"compare", "ladder"})
-        for what, items in (("ladder", self.ladder), ("compare", self.compare)):
-            for v in items:
-                data = {**copy.deepcopy(base), "compare": [], "ladder": []}
-                for key, value in v.set.items():
-                    set_dotted(data, key, value, f"[[{what}]] {v.name!r}: {key}")
-                try:
-                    type(self).model_validate(data)
-                except ValidationError as exc:
-                    errs = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-                    raise ValueError(f"[[{what}]] {v.name!r} sets an invalid recipe: {errs}") from None
-        return self

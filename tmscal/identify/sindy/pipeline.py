@@ -1,21 +1,19 @@
 """``tmscal identify`` with ``kind = "sindy"``: the thesis's pipeline, with stability-aware selection,
-simulation-error refinement, a refit on train + validation, and a ladder of structures.
+simulation-error refinement and a refit on train + validation, as an identify kind of the shared
+layer (:mod:`tmscal.identify.runner`, which adds the ladder, evaluation datasets, comparisons,
+baselines and the shared report).
 
-Stages (each with a progress bar): cut the dataset into train / validation / test pieces;
-read the data's scales and set what the recipe leaves ``"auto"`` (:mod:`tmscal.identify.scales`);
-then for each rung of the recipe's ``[[ladder]]`` (or the recipe alone): filter and
-differentiate each piece; find fixed relations among the outputs; choose the actuator lags;
-fit the output equations; sweep λ for the state equations; refine the best λ's model on
-free-run error over training segments; free-run every validation piece with each model;
+:meth:`SindyKind.select` (per recipe or ladder rung): read what the recipe leaves ``"auto"``
+from the data's scales; filter and differentiate each piece; find fixed relations among the
+outputs; choose the actuator lags; fit the output equations; sweep λ for the state equations;
+refine the best λ's model on free-run error over training segments (from the sparse fit and/or a
+relaxation start, at one or more horizons); free-run every validation piece with each model;
 select, among the models that diverge on **no** validation piece, the one with the least
-validation error (fewer terms on a tie); do the same per configuration when the recipe asks,
-and keep the better of global and switched models. The rung of least validation error wins;
-its chosen structure (λ, stage, lags) is fitted again on train + validation (``split.refit``),
-and the test pieces are free-run only then. Test errors are reported, never used to choose.
-
-Whatever failed or was replaced on the way is an :class:`IdentifyWarning` of the result (the runner
-hands each to ``ctx.warn``): a selected model that diverges, a failed refinement or lag choice,
-a failed comparison.
+validation error (fewer terms on a tie); do the same per configuration when the recipe asks, and
+keep the better of global and switched models. :meth:`SindyKind.finish`: fit the chosen
+structure again on train + validation (``split.refit``) and free-run the train and test pieces.
+Test errors are reported, never used to choose. What failed or was replaced on the way is an
+:class:`~tmscal.identify.runner.IdentifyWarning` of the candidate or the result.
 """
 
 from __future__ import annotations
@@ -25,26 +23,25 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tmscal.data import store
 from tmscal.errors import ConfigError, TmscalError
 from tmscal.identify import evaluate as E
+from tmscal.identify import runner as RN
 from tmscal.identify import scales as SC
-from tmscal.identify import structure as S
 from tmscal.identify.estimate import Case
-from tmscal.identify.input_lags import apply_lags, choose_lags
-from tmscal.identify.pieces import Piece, copy_raw, cut, preprocess, resolve_roles, whole_cases
-from tmscal.identify.refine import refine
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.sindy_recipe import SindyRecipe
-from tmscal.identify.sparse_fit import (
-    FitSetup, build_library, canonical_units, contraction_for, fit_models, fit_outputs, physics_families, physics_replaces,
+from tmscal.identify.pieces import Piece, preprocess
+from tmscal.identify.runner import Data, Identified, IdentifyWarning
+from tmscal.identify.sindy import structure as S
+from tmscal.identify.sindy.input_lags import apply_lags, choose_lags
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.recipe import SindyRecipe
+from tmscal.identify.sindy.refine import refine
+from tmscal.identify.sindy.sparse_fit import (
+    FitSetup, build_library, contraction_for, fit_models, fit_outputs, physics_families, physics_replaces,
     relaxation_start, rescales_for,
 )
-from tmscal.identify.summary import baselines, set_summary, worst_of
 from tmscal.models.simulate import simulate
 from tmscal.parallel import Executor
 from tmscal.progress import of
-from tmscal.recipes import runner, set_dotted
 
 
 REFINE_MAX_CASES = 60
@@ -56,15 +53,6 @@ LAG_MAX_CASES = 60
 STABILITY_TRAIN_CASES = 60
 """Training pieces every candidate is also free-run on: a divergence there rejects it like one
 on validation (more conditions seen than validation alone holds)."""
-
-
-@dataclass
-class IdentifyWarning:
-    """Something that failed, was skipped or replaced: ``degrades`` when it changes what the user gets."""
-
-    code: str
-    message: str
-    degrades: bool = True
 
 
 @dataclass
@@ -110,10 +98,12 @@ class Selection:
 
 
 @dataclass
-class Fitted:
-    """One recipe (or ladder rung) fitted and selected on validation, before the refit."""
+class SindyCandidate:
+    """One recipe (or ladder rung) fitted and selected on validation, before the refit
+    (a :class:`~tmscal.identify.runner.Candidate`)."""
 
     recipe: SindyRecipe
+    data: Data
     pieces: dict
     setup: FitSetup
     judge: E.Judge
@@ -132,40 +122,37 @@ class Fitted:
     stage_s: dict
     warnings: list
 
+    @property
+    def key(self) -> tuple:
+        return self.selected.key
+
+    def ladder_row(self) -> dict:
+        sel = self.selected
+        return {"n_active_terms": sum(m.n_active for m in sel.models.values()), "n_diverged_validation": sel.validation.n_diverged,
+                "validation_score": sel.score, "stage": ", ".join(sorted({o.stage for o in sel.options.values()})),
+                "validation_sim_rmse": dict(sel.validation.rmse), "input_lags_s": self.input_lags}
+
 
 @dataclass
-class SindyResult:
+class SindyResult(Identified):
     """Everything a SINDy run found (the report and the metrics are built from it)."""
 
-    recipe: SindyRecipe
-    dataset: object
-    roles: object
-    units: dict
-    pieces: dict
-    setup: FitSetup
-    sweep: list  # all Options of all candidate kinds, for the tables
-    candidates: list  # Selection per kind
-    selected: Selection
-    attribute: str | None
-    sets: dict  # "train" / "validation" / "test" -> SetErrors
-    final: dict = field(default_factory=dict)  # group -> the model used for test (refitted)
-    judge: E.Judge | None = None
-    extrapolation: dict = field(default_factory=dict)
-    comparison: list = field(default_factory=list)
+    setup: FitSetup | None = None
+    sweep: list = field(default_factory=list)  # all Options of all candidate kinds, for the tables
+    candidates: list = field(default_factory=list)  # Selection per kind
+    selected: Selection | None = None
     relations: list = field(default_factory=list)
     correlation: tuple | None = None
     reduction: object = None
     output_thresholds: dict = field(default_factory=dict)
-    stage_s: dict = field(default_factory=dict)
     state_scale: dict = field(default_factory=dict)
     input_lags: dict = field(default_factory=dict)  # channel -> τ (s) the model's inputs are lagged by
     lag_history: list = field(default_factory=list)
-    scales: SC.Scales | None = None
     auto: dict = field(default_factory=dict)  # recipe key -> the value read from the data
-    ladder: list = field(default_factory=list)  # one row per rung
-    refit: dict = field(default_factory=dict)
-    warnings: list = field(default_factory=list)
-    baselines: dict = field(default_factory=dict)  # channel -> {baseline: test RMSE}
+
+    @property
+    def scales(self) -> SC.Scales:
+        return self.data.scales
 
 
 # --- SINDy's decoupled per-state free runs ----------------------------------------------------
@@ -219,7 +206,7 @@ def _divergences(model: SindyModel, pieces: list[Piece], judge) -> int:
 
 # --- refinement -------------------------------------------------------------------------------
 def _refine(model: SindyModel, cases: list[Case], spec, seed: int):
-    """:func:`~tmscal.identify.refine.refine` with the recipe's settings (segments in seconds)."""
+    """:func:`~tmscal.identify.sindy.refine.refine` with the recipe's settings (segments in seconds)."""
     dt = float(cases[0].t[1] - cases[0].t[0])
     try:
         (seg_s, n_seg), = spec.horizons()
@@ -361,7 +348,7 @@ def _sweep_group(setup, judge, group, train, validation, recipe, executor, progr
 
 
 def _relaxation_model(setup, train, tau, like: SindyModel) -> SindyModel | None:
-    """The relaxation start (:func:`~tmscal.identify.sparse_fit.relaxation_start`) as a model with
+    """The relaxation start (:func:`~tmscal.identify.sindy.sparse_fit.relaxation_start`) as a model with
     ``like``'s output equations, or None when the library lacks its terms."""
     coef = relaxation_start(setup, train, tau)
     if coef is None:
@@ -468,7 +455,7 @@ def _fit_structure(setup, option: Option, fit_pieces, out_thr, recipe, executor,
                               meta={**models[0].meta, "threshold": list(lam), "lambda": "per state"}), None
 
 
-def refit(fitted: Fitted, executor, progress) -> tuple[dict, dict, list]:
+def refit(fitted: SindyCandidate, executor, progress) -> tuple[dict, dict, list]:
     """The selected structure of each group fitted on its train + validation pieces.
 
     A refitted model that diverges on more of those pieces than the selected one is not used
@@ -611,31 +598,21 @@ def resolve_auto(recipe: SindyRecipe, sc: SC.Scales, roles, units) -> tuple[Sind
     return (recipe.model_copy(update=updates) if updates else recipe), done
 
 
-def _load(recipe: SindyRecipe, store_dir):
-    if not recipe.dataset:
-        raise ConfigError(f"recipe {recipe.name!r} names no dataset; give --dataset NAME")
-    ds = store.load(recipe.dataset, store_dir)
-    roles = resolve_roles(ds, recipe.channels)
-    raw = cut(ds, roles, recipe.split, recipe.seed)
-    return ds, roles, raw
-
-
-def fit_select(recipe: SindyRecipe, ds, roles, raw: dict, sc: SC.Scales, executor: Executor, progress) -> Fitted:
-    """Prepare the pieces of ``recipe`` (its ``"auto"`` settings read from ``sc``), fit and select on validation."""
+def fit_select(recipe: SindyRecipe, data: Data, executor: Executor, progress) -> SindyCandidate:
+    """Prepare the pieces of ``recipe`` (its ``"auto"`` settings read from the data's scales), fit and select on validation."""
     t0 = time.perf_counter()
     stage_s, warnings = {}, []
-    units = canonical_units(ds, roles)
+    roles, units, sc = data.roles, data.units, data.scales
     recipe, auto = resolve_auto(recipe, sc, roles, units)
-    pieces = {s: copy_raw(v) for s, v in raw.items()}
+    pieces = data.pieces()
     with of(progress).task("filter and derivatives", total=3) as advance:
         for s in ("train", "validation", "test"):
             preprocess(pieces[s], roles, recipe.filter, recipe.derivatives)
             advance(1)
     stage_s["preprocess"] = time.perf_counter() - t0
     relations, corr, reduction = _structure(recipe, roles, pieces)
-    bounds = E.divergence_bounds(pieces["train"] + pieces["validation"], roles, units)
-    judge = E.Judge(roles, units, bounds, recipe.evaluate.initial_state)
-    setup = _setup(recipe, units, roles, pieces["train"], relations, bounds)
+    judge = data.judge(recipe.evaluate.initial_state)
+    setup = _setup(recipe, units, roles, pieces["train"], relations, judge.bounds)
     lags, lag_history = {}, []
     if recipe.input_lags.channels or recipe.input_lags.fixed:
         t_lag = time.perf_counter()
@@ -648,7 +625,7 @@ def fit_select(recipe: SindyRecipe, ds, roles, raw: dict, sc: SC.Scales, executo
             raise
         except TmscalError as exc:
             warnings.append(IdentifyWarning("input_lags_failed", f"the actuator lags could not be chosen ({exc}); the model reads "
-                                    "the inputs without them"))
+                                            "the inputs without them"))
         stage_s["input_lags"] = time.perf_counter() - t_lag
     if lags:
         for s in ("train", "validation", "test"):
@@ -666,255 +643,107 @@ def fit_select(recipe: SindyRecipe, ds, roles, raw: dict, sc: SC.Scales, executo
         elif o.refine and o.refine.get("status") == "skipped":
             warnings.append(IdentifyWarning("refine_skipped", f"refinement skipped: {o.refine['message']}", degrades=False))
     attribute = None if best.kind == "global" else recipe.models.attribute
-    return Fitted(recipe, pieces, setup, judge, sweep, candidates, best, attribute, out_thr, scale, lags, lag_history,
-                  relations, corr, reduction, auto, stage_s, warnings)
+    return SindyCandidate(recipe, data, pieces, setup, judge, sweep, candidates, best, attribute, out_thr, scale, lags,
+                          lag_history, relations, corr, reduction, auto, stage_s, warnings)
 
 
-def _variant(recipe: SindyRecipe, sets: dict, what: str) -> SindyRecipe:
-    """``recipe`` with dotted overrides (a ladder rung or a comparison), without its own ladder,
-    comparisons and evaluation datasets."""
-    data = recipe.model_dump(mode="json", exclude={"compare", "evaluate", "acceptance", "ladder"})
-    data["evaluate"] = {"initial_state": recipe.evaluate.initial_state}
-    for key, value in sets.items():
-        set_dotted(data, key, value, f"{what}: {key}")
-    try:
-        vr = SindyRecipe.model_validate({**data, "compare": [], "ladder": []})
-    except Exception as exc:
-        raise ConfigError(f"{what}: {exc}") from None
-    vr.name = recipe.name
-    return vr
+def lam_text(lam) -> str:
+    """A threshold, the per-state list, or a named start, compactly."""
+    if isinstance(lam, (list, tuple)):
+        return "/".join(f"{v:g}" for v in lam)
+    return lam if isinstance(lam, str) else f"{lam:g}"
 
 
-def _ladder(recipe, ds, roles, raw, sc, executor, progress) -> tuple[Fitted, list, list]:
-    """Each rung fitted and selected on validation; the winner (no divergence, least validation score)."""
-    rows, fitted, warnings = [], [], []
-    for rung in recipe.ladder:
-        what = f"[[ladder]] {rung.name!r}"
-        try:
-            f = fit_select(_variant(recipe, rung.set, what), ds, roles, raw, sc, executor, progress)
-        except ConfigError as exc:
-            rows.append({"name": rung.name, "set": rung.set, "status": "not applicable", "message": str(exc)})
-            continue
-        except TmscalError as exc:
-            rows.append({"name": rung.name, "set": rung.set, "status": "failed", "message": str(exc)})
-            warnings.append(IdentifyWarning("ladder_rung_failed", f"{what} failed: {exc}"))
-            continue
-        sel = f.selected
-        rows.append({"name": rung.name, "set": rung.set, "status": "fitted", "n_active_terms": sum(m.n_active for m in sel.models.values()),
-                     "n_diverged_validation": sel.validation.n_diverged, "validation_score": sel.score,
-                     "stage": ", ".join(sorted({o.stage for o in sel.options.values()})),
-                     "validation_sim_rmse": dict(sel.validation.rmse), "input_lags_s": f.input_lags})
-        fitted.append((len(rows) - 1, f))
-    if not fitted:
-        raise ConfigError("no [[ladder]] rung could be fitted: " + "; ".join(f"{r['name']}: {r['message']}" for r in rows))
-    i_best, best = min(fitted, key=lambda item: item[1].selected.key)
-    for i, r in enumerate(rows):
-        r["selected"] = i == i_best
-    return best, rows, warnings
+class SindyKind:
+    """The SINDy identify kind (see :class:`tmscal.identify.runner.IdentifyKind`)."""
+
+    name = "sindy"
+    recipe_class = SindyRecipe
+
+    def select(self, recipe: SindyRecipe, data: Data, executor, progress) -> SindyCandidate:
+        return fit_select(recipe, data, executor, progress)
+
+    def finish(self, cand: SindyCandidate, executor, progress) -> SindyResult:
+        stage_s = dict(cand.stage_s)
+        t0 = time.perf_counter()
+        final, refit_info, warnings = refit(cand, executor, progress)
+        stage_s["refit"] = time.perf_counter() - t0
+        for m in (*final.values(), *cand.selected.models.values()):
+            m.meta["input_lags_s"] = cand.input_lags
+        t1 = time.perf_counter()
+        sets = {"validation": cand.selected.validation}
+        for s in ("test", "train"):
+            sets[s] = E.evaluate_set(final, cand.attribute, cand.pieces[s], cand.judge, executor, progress, f"free run: {s}")
+        stage_s["evaluate"] = time.perf_counter() - t1
+        return SindyResult(
+            cand.recipe, cand.data, cand.pieces, cand.judge, final, cand.attribute, sets, refit=refit_info,
+            warnings=warnings, stage_s=stage_s, setup=cand.setup, sweep=cand.sweep, candidates=cand.candidates,
+            selected=cand.selected, relations=cand.relations, correlation=cand.correlation, reduction=cand.reduction,
+            output_thresholds=cand.out_thr, state_scale=cand.scale, input_lags=cand.input_lags,
+            lag_history=cand.lag_history, auto=cand.auto,
+        )
+
+    def prepare(self, res: SindyResult, pieces: list) -> None:
+        preprocess(pieces, res.roles, res.recipe.filter, res.recipe.derivatives)
+        if res.input_lags:
+            apply_lags(pieces, res.roles.inputs, res.input_lags)
+
+    def headline(self, res: SindyResult) -> dict:
+        sel = res.selected
+        one = sel.kind == "global"
+        return {
+            "model_selected": sel.kind,
+            "lambda_selected": sel.options[None].lam if one else {str(g): o.lam for g, o in sel.options.items()},
+            "stage_selected": sel.options[None].stage if one else {str(g): o.stage for g, o in sel.options.items()},
+            "n_active_terms": int(sum(m.n_active for m in res.final.values())),
+            "validation_score": sel.score,
+        }
+
+    def describe(self, res: SindyResult, h: dict) -> tuple[str, str, list]:
+        roles = res.roles
+        structure = f"the “{h['structure_selected']}” structure of the ladder" if h["structure_selected"] else "the recipe's library"
+        what = (f"Model: SINDy with control, {structure}: states {', '.join(roles.states)}"
+                f"{'; algebraic outputs ' + ', '.join(roles.outputs) if roles.outputs else ''}; inputs "
+                f"{', '.join(roles.inputs) or 'none'}; disturbances {', '.join(roles.disturbances) or 'none'}.")
+        stages = h["stage_selected"] if isinstance(h["stage_selected"], str) else ", ".join(
+            f"{k}: {v}" for k, v in h["stage_selected"].items())
+        lam = lam_text(h["lambda_selected"]) if not isinstance(h["lambda_selected"], dict) else ", ".join(
+            f"{k}: {lam_text(v)}" for k, v in h["lambda_selected"].items())
+        size = (f"Size: {h['n_active_terms']} active terms ({h['model_selected']} model, {stages}, λ {lam}), chosen on "
+                f"validation and fitted on {res.refit.get('fitted_on', 'train')}; the test pieces were never used to choose.")
+        notes = []
+        if res.input_lags:
+            notes.append("Actuator lags: " + ", ".join(f"{c} {t:g} s" for c, t in res.input_lags.items()) + ".")
+        return what, size, notes
+
+    def metrics(self, res: SindyResult) -> dict:
+        return {"relations": [r.text() for r in res.relations], "input_lags_s": res.input_lags,
+                "settings_from_data": res.auto, "scales": res.scales.to_dict()}
+
+    def document(self, res: SindyResult, doc) -> None:
+        from tmscal.identify.sindy.report import sections
+
+        sections(res, doc)
+
+    def save(self, res: SindyResult, artifacts) -> None:
+        for g, m in res.final.items():
+            m.save(artifacts / ("model.json" if g is None else f"model-{g}.json"))
 
 
-def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=None, *, compare: bool = True, store_dir=None) -> SindyResult:
-    """Run the whole pipeline of ``recipe``.
-
-    Parameters
-    ----------
-    recipe : SindyRecipe
-    executor : Executor, optional
-        Runs the λ sweep's refinement and free runs, and the test free runs (serial by default).
-    progress : Progress, optional
-    compare : bool
-        Also fit the recipe's ``[[compare]]`` variants.
-    store_dir : path, optional
-        The dataset store (default: the working store, then the shipped datasets).
-
-    Returns
-    -------
-    SindyResult
-    """
-    executor = executor or Executor()
-    t0 = time.perf_counter()
-    ds, roles, raw = _load(recipe, store_dir)
-    sc = SC.data_scales(raw["train"])
-    if recipe.ladder:
-        fitted, ladder_rows, warnings = _ladder(recipe, ds, roles, raw, sc, executor, progress)
-    else:
-        fitted, ladder_rows, warnings = fit_select(recipe, ds, roles, raw, sc, executor, progress), [], []
-    warnings += fitted.warnings
-    stage_s = dict(fitted.stage_s)
-    t2 = time.perf_counter()
-    final, refit_info, w = refit(fitted, executor, progress)
-    warnings += w
-    stage_s["refit"] = time.perf_counter() - t2
-    for m in (*final.values(), *fitted.selected.models.values()):
-        m.meta["input_lags_s"] = fitted.input_lags
-    t3 = time.perf_counter()
-    pieces, judge, attribute = fitted.pieces, fitted.judge, fitted.attribute
-    sets = {"validation": fitted.selected.validation}
-    for s in ("test", "train"):
-        sets[s] = E.evaluate_set(final, attribute, pieces[s], judge, executor, progress, f"free run: {s}")
-    stage_s["evaluate"] = time.perf_counter() - t3
-    result = SindyResult(fitted.recipe, ds, roles, fitted.setup.units, pieces, fitted.setup, fitted.sweep, fitted.candidates,
-                         fitted.selected, attribute, sets, final=final, judge=judge, relations=fitted.relations,
-                         correlation=fitted.correlation, reduction=fitted.reduction, output_thresholds=fitted.out_thr,
-                         state_scale=fitted.scale, input_lags=fitted.input_lags, lag_history=fitted.lag_history,
-                         scales=sc, auto=fitted.auto, ladder=ladder_rows, refit=refit_info, warnings=warnings)
-    result.warnings += _divergence_warnings(result)
-    result.baselines = baselines(pieces["train"] + pieces["validation"] if recipe.split.refit else pieces["train"],
-                                 pieces["test"], roles)
-    t4 = time.perf_counter()
-    for name in recipe.evaluate.datasets:
-        result.extrapolation[name] = evaluate_on(result, name, executor, progress, store_dir)
-        n = result.extrapolation[name].n_diverged
-        if n:
-            result.warnings.append(IdentifyWarning("extrapolation_diverged", f"the model diverges on {n} of "
-                                           f"{len(result.extrapolation[name].names)} cases of [evaluate] dataset {name!r}",
-                                           degrades=False))
-    stage_s["extrapolation"] = time.perf_counter() - t4
-    if compare:
-        t5 = time.perf_counter()
-        result.comparison = [compare_variant(recipe, v, executor, progress, store_dir) for v in recipe.compare]
-        for row in result.comparison:
-            if row.get("status") == "failed":
-                result.warnings.append(IdentifyWarning("comparison_failed", f"[[compare]] {row['name']!r} failed: {row['message']}"))
-        _deltas(result)
-        stage_s["compare"] = time.perf_counter() - t5
-    stage_s["total"] = time.perf_counter() - t0
-    result.stage_s = stage_s
-    return result
+SINDY = RN.register_kind(SindyKind())
 
 
-def _divergence_warnings(res: SindyResult) -> list[IdentifyWarning]:
-    out = []
-    for s, label in (("validation", "validation"), ("test", "test")):
-        err = res.sets[s]
-        if err.n_diverged:
-            first = err.diverged[0]
-            every = " (every candidate diverged there: the least bad one was taken)" if s == "validation" else ""
-            out.append(IdentifyWarning("selected_model_diverged", f"the selected model diverges on {err.n_diverged} of "
-                               f"{len(err.names)} {label} pieces{every}; first: {first}: {err.messages.get(first, '')}"))
-    return out
+def identify(recipe: SindyRecipe, executor: Executor | None = None, progress=None, *, compare: bool = True,
+             store_dir=None) -> SindyResult:
+    """The whole run of ``recipe`` (:func:`tmscal.identify.runner.identify` of the SINDy kind)."""
+    return RN.identify(SINDY, recipe, executor, progress, compare=compare, store_dir=store_dir)
 
 
-def evaluate_on(result: SindyResult, name: str, executor, progress, store_dir=None) -> E.SetErrors:
-    """Free-run the final model on every case of dataset ``name`` (fitted elsewhere)."""
-    ds = store.load(name, store_dir)
-    roles = result.roles
-    missing = [c for c in roles.all if c not in ds.channel_names]
-    if missing:
-        raise ConfigError(f"[evaluate] dataset {name!r} lacks the model's channels {missing}")
-    for c in roles.all:
-        if ds.channel(c).unit != result.units[c]:
-            raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the model's in {result.units[c]}")
-    pieces = whole_cases(ds, roles)
-    preprocess(pieces, roles, result.recipe.filter, result.recipe.derivatives)
-    if result.input_lags:
-        apply_lags(pieces, roles.inputs, result.input_lags)
-    return E.evaluate_set(result.final, result.attribute, pieces, result.judge, executor, progress, f"free run: {name}")
-
-
-def compare_variant(recipe: SindyRecipe, variant, executor, progress, store_dir=None) -> dict:
-    """Fit a ``[[compare]]`` variant of ``recipe`` on the same split; its validation and test errors
-    (``status = "failed"`` and the message when it cannot be fitted)."""
-    row = {"name": variant.name, "set": variant.set}
-    try:
-        vr = _variant(recipe, variant.set, f"[[compare]] {variant.name!r}")
-        vr.name = f"{recipe.name}:{variant.name}"
-        res = identify(vr, executor, progress, compare=False, store_dir=store_dir)
-    except TmscalError as exc:
-        row.update({"status": "failed", "message": str(exc)})
-        return row
-    row["status"] = "ok" if not any(w.degrades for w in res.warnings) else "degraded"
-    row.update(headline(res))
-    return row
-
-
-DELTA_KEYS = ("mean_test_sim_rmse_temperature", "max_test_sim_rmse_temperature", "mean_test_sim_smape_flow",
-              "mean_test_sim_nrmse", "max_test_sim_nrmse")
-
-
-def _deltas(result: SindyResult) -> None:
-    """Each comparison row's test errors minus this recipe's (positive: this recipe is better),
-    for the headline figures and every channel's test RMSE."""
-    h = headline(result)
-
-    def delta(a, b):
-        return a - b if a is not None and b is not None and np.isfinite(a) and np.isfinite(b) else None
-
-    for row in result.comparison:
-        if row.get("status") == "failed":
-            continue
-        for k in DELTA_KEYS:
-            row[f"delta_{k}"] = delta(row.get(k), h.get(k))
-        row["delta_test_sim_rmse"] = {c: delta(row["test_sim_rmse"].get(c), v) for c, v in h["test_sim_rmse"].items()}
-
-
-# --- summaries -------------------------------------------------------------------------------------
 def headline(res: SindyResult) -> dict:
     """The selection and the headline errors (also one row of the model comparison)."""
-    test, val = set_summary(res.sets["test"], res.units), set_summary(res.sets["validation"], res.units)
-    sel = res.selected
-    one = sel.kind == "global"
-    return {
-        "model_selected": sel.kind,
-        "lambda_selected": sel.options[None].lam if one else {str(g): o.lam for g, o in sel.options.items()},
-        "stage_selected": sel.options[None].stage if one else {str(g): o.stage for g, o in sel.options.items()},
-        "structure_selected": next((r["name"] for r in res.ladder if r.get("selected")), None),
-        "n_active_terms": int(sum(m.n_active for m in res.final.values())),
-        "validation_score": sel.score,
-        "mean_test_sim_rmse_temperature": test["mean_sim_rmse_temperature"],
-        "max_test_sim_rmse_temperature": test["max_sim_rmse_temperature"],
-        "mean_test_sim_smape_flow": test["mean_sim_smape_flow"],
-        "mean_test_sim_nrmse": test["mean_sim_nrmse"],
-        "max_test_sim_nrmse": test["max_sim_nrmse"],
-        "test_sim_rmse": test["sim_rmse"],
-        "n_diverged_test": test["n_diverged"],
-        "n_diverged_validation": val["n_diverged"],
-        "mean_validation_sim_rmse_temperature": val["mean_sim_rmse_temperature"],
-        "mean_validation_sim_nrmse": val["mean_sim_nrmse"],
-    }
+    return RN.headline(SINDY, res)
 
 
 def metrics(res: SindyResult) -> dict:
-    """``summary.json`` metrics (the keys issue 5 names, and the per-channel figures)."""
-    out = headline(res)
-    out["states"] = {}
-    for c in [*res.roles.states, *res.roles.outputs]:
-        entry = {"unit": res.units[c]}
-        for s, err in res.sets.items():
-            entry[f"{s}_sim_rmse"] = err.rmse[c]
-            entry[f"{s}_sim_nrmse"] = err.nrmse[c]
-            entry[f"{s}_sim_smape"] = err.smape[c]
-            if c in err.deriv_rmse:
-                entry[f"{s}_deriv_rmse"] = err.deriv_rmse[c]
-        b = res.judge.bounds.get(c)
-        entry["divergence_bounds"] = [b.lower, b.upper] if b is not None else None
-        out["states"][c] = entry
-    out["sets"] = {s: set_summary(err, res.units) for s, err in res.sets.items()}
-    out["extrapolation"] = {n: set_summary(err, res.units) for n, err in res.extrapolation.items()}
-    if res.extrapolation:
-        out["extrapolation_all"] = worst_of(list(out["extrapolation"].values()))
-    out["baselines"] = res.baselines
-    out["relations"] = [r.text() for r in res.relations]
-    out["input_lags_s"] = res.input_lags
-    out["settings_from_data"] = res.auto
-    out["scales"] = res.scales.to_dict() if res.scales is not None else None
-    out["refit"] = {k: v for k, v in res.refit.items() if k != "groups"} | {
-        "kept": {g: i["kept"] for g, i in res.refit.get("groups", {}).items()}}
-    out["ladder"] = {r["name"]: {k: v for k, v in r.items() if k not in ("name", "set")} for r in res.ladder}
-    out["comparison"] = {row["name"]: {k: v for k, v in row.items() if k not in ("name", "set")} for row in res.comparison}
-    out["wall_s"] = res.stage_s
-    return out
-
-
-@runner("sindy")
-def run_sindy(recipe: SindyRecipe, ctx):
-    """The ``sindy`` runner: identify, save the final models, hand on the warnings, build the report."""
-    from tmscal.identify.sindy_report import document
-
-    res = identify(recipe, ctx.executor, ctx.progress, store_dir=ctx.store)
-    for w in res.warnings:
-        ctx.warn(w.code, w.message, degrades=w.degrades)
-    if ctx.artifacts is not None:
-        for g, m in res.final.items():
-            m.save(ctx.artifacts / ("model.json" if g is None else f"model-{g}.json"))
-    return metrics(res), document(res), {"name": res.dataset.name, "sha256": res.dataset.content_sha256()}
+    """``summary.json`` metrics."""
+    return RN.metrics(SINDY, res)

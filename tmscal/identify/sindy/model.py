@@ -11,7 +11,7 @@ are substituted by their own equations; the output equations read only ``x, u, d
 
 Units. ``coef`` and ``output_coef`` are in the units of the un-normalised terms: if the
 regression ran on normalised library columns (``θ_j / ‖θ_j‖``), the map back
-(``ξ_j / ‖θ_j‖``) happens **before** this object is built (:mod:`tmscal.identify.gram` returns
+(``ξ_j / ‖θ_j‖``) happens **before** this object is built (:mod:`tmscal.identify.sindy.gram` returns
 coefficients in those units). Explicit channel rescales
 (:class:`~tmscal.signals.scaling.ChannelRescale`, ``z' = factor · z + offset``: flows l/s ->
 l/min, pump speed rpm -> rpm/1000, z-scores) stay **inside** this object (``rescales``): the
@@ -21,7 +21,7 @@ the rescaled rate ``factor · dx/dt`` and an output equation the rescaled output
 
 Coefficients outside the ``active`` masks are zero. :attr:`theta` is the vector of active
 state coefficients (state by state, terms in library order), the unknowns of
-:mod:`tmscal.identify.refine`; ``to_model(parametric=True)`` makes them the model's ``p``.
+:mod:`tmscal.identify.sindy.refine`; ``to_model(parametric=True)`` makes them the model's ``p``.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import numpy as np
 
 from tmscal.data import units as U
 from tmscal.errors import ArtifactError, ConfigError, DataError, UnitError
-from tmscal.identify.terms import Library
+from tmscal.identify.sindy.terms import Library
 from tmscal.models.artifacts import (
     ArraySpec,
     ArtifactSpec,

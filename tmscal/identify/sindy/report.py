@@ -1,90 +1,31 @@
-"""The report of a SINDy run: the headline, the ladder of structures, the settings read from the
-data, errors by set, test trajectories, divergence bounds, the λ selection, the contraction
-constraints, equations and refinement, the structure findings, evaluation datasets and
-comparisons."""
+"""The SINDy sections of a run's report (after the shared headline, ladder, trajectories and
+sets): errors per channel and set as bars, the settings read from the data, the λ selection, the
+contraction constraints, equations and refinement, the structure findings, wall time by stage."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from tmscal.document import BarFigure, Document, HeatmapFigure, LineFigure, Panel, Series, Table
+from tmscal.document import BarFigure, HeatmapFigure, LineFigure, Panel, Series, Table
 from tmscal.identify import report_blocks as B
-from tmscal.identify.sindy import SindyResult, headline
+from tmscal.identify.sindy.pipeline import SindyResult, lam_text as _lam
 from tmscal.identify.summary import is_flow
 
 
-def document(res: SindyResult) -> Document:
-    """The report document of ``res``."""
-    r, h = res.recipe, headline(res)
-    doc = Document(f"{r.name}: SINDy identification on {res.dataset.name}")
-    _headline(doc, res, h)
-    if res.ladder:
-        _ladder(doc, res)
-    B.trajectories(doc, res.final, res.attribute, res.pieces["test"], res.sets["test"], res.judge, res.units)
-    B.sets(doc, res.sets, res.units, notes=[
-        f"Split by {r.split.by} (seed {r.seed}): {len(res.pieces['train'])} train, {len(res.pieces['validation'])} "
-        f"validation, {len(res.pieces['test'])} test pieces. Validation: the model as selected (fitted on train); "
-        f"train and test: the final model ({res.refit.get('fitted_on', 'train')}). Free-run errors are against the "
-        "raw measurements."])
+def sections(res: SindyResult, doc) -> None:
+    """Append the SINDy sections of ``res`` to ``doc``."""
     _bars(doc, res)
     B.settings_from_data(doc, res.auto, res.scales)
-    B.bounds(doc, res.judge.bounds, res.units, res.judge.margin, res.judge.initial)
     _selection(doc, res)
-    if r.stability.contraction:
+    if res.recipe.stability.contraction:
         _stability(doc, res)
     _equations(doc, res)
     _structure(doc, res)
-    B.extrapolation(doc, res.extrapolation, res.units)
-    B.comparison(doc, h, res.comparison, [*res.roles.states, *res.roles.outputs], res.units)
     doc.section("Wall time by stage").tables.append(Table("Wall time by stage [s]", ["stage", "s"], [[k, v] for k, v in res.stage_s.items()]))
-    return doc
 
 
 def _g(g) -> str:
     return "global" if g is None else str(g)
-
-
-def _lam(lam) -> str:
-    """A threshold, the per-state list, or a named start, compactly."""
-    if isinstance(lam, (list, tuple)):
-        return "/".join(f"{v:g}" for v in lam)
-    return lam if isinstance(lam, str) else f"{lam:g}"
-
-
-def _headline(doc, res, h):
-    roles = res.roles
-    structure = f"the “{h['structure_selected']}” structure of the ladder" if h["structure_selected"] else "the recipe's library"
-    what = (f"Model: SINDy with control, {structure}: states {', '.join(roles.states)}"
-            f"{'; algebraic outputs ' + ', '.join(roles.outputs) if roles.outputs else ''}; inputs "
-            f"{', '.join(roles.inputs) or 'none'}; disturbances {', '.join(roles.disturbances) or 'none'}.")
-    stages = h["stage_selected"] if isinstance(h["stage_selected"], str) else ", ".join(f"{k}: {v}" for k, v in h["stage_selected"].items())
-    lam = _lam(h["lambda_selected"]) if not isinstance(h["lambda_selected"], dict) else ", ".join(
-        f"{k}: {_lam(v)}" for k, v in h["lambda_selected"].items())
-    refit = res.refit.get("fitted_on", "train")
-    size = (f"Size: {h['n_active_terms']} active terms ({h['model_selected']} model, {stages}, λ {lam}), chosen on "
-            f"validation and fitted on {refit}; the test pieces were never used to choose.")
-    notes = []
-    if res.input_lags:
-        notes.append("Actuator lags: " + ", ".join(f"{c} {t:g} s" for c, t in res.input_lags.items()) + ".")
-    notes.append("Pass or fail: the status and acceptance at the top of the page; every warning is listed there.")
-    B.headline(doc, what, size, res.sets["test"], res.units, res.baselines, notes)
-
-
-def _ladder(doc, res):
-    s = doc.section("Ladder of structures", "Each structure is this recipe with the overrides shown, swept over λ, refined on "
-                    "free-run error and selected on validation; the one of least validation score (no divergence first) "
-                    "is fitted again and tested.")
-    chans = res.roles.states
-    rows = []
-    for r in res.ladder:
-        vr = r.get("validation_sim_rmse", {})
-        rows.append([("▶ " if r.get("selected") else "") + r["name"], "; ".join(f"{k}={v}" for k, v in r["set"].items()),
-                     r["status"] if r["status"] == "fitted" else f"{r['status']}: {r.get('message', '')}",
-                     r.get("n_active_terms"), r.get("stage"), r.get("n_diverged_validation"), r.get("validation_score"),
-                     *[vr.get(c) for c in chans]])
-    s.tables.append(Table("Structures tried (validation)", ["structure", "overrides", "status", "terms", "stage",
-                                                            "diverged", "score", *[f"{c} RMSE [{res.units[c]}]" for c in chans]], rows,
-                          note="score: the mean over states of the pooled validation RMSE over the state's training spread."))
 
 
 def _bars(doc, res):
