@@ -427,9 +427,11 @@ def read_table(file: Path, columns: list[str]) -> pd.DataFrame:
         missing = [c for c in columns if c not in have]
         if missing:
             raise ArtifactError(f"{file}: has no column {missing[0]!r}, which dataset.json lists; the dataset is damaged")
-        table = pf.read(columns=columns)
-    except (pa.ArrowException, OSError) as exc:
-        raise ArtifactError(f"{file}: not a readable parquet table ({exc}); the dataset is damaged") from None
+        table = pf.read(columns=columns).replace_schema_metadata(None)  # pandas' own JSON in it is not needed
+    except ArtifactError:
+        raise
+    except Exception as exc:  # ArrowException, OSError, a damaged footer's UnicodeDecodeError: all "damaged"
+        raise ArtifactError(f"{file}: not a readable parquet table ({type(exc).__name__}: {exc}); the dataset is damaged") from None
     for field in table.schema:
         ok = pa.types.is_integer(field.type) if field.name == "case" else (
             pa.types.is_floating(field.type) or pa.types.is_integer(field.type))
