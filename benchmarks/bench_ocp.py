@@ -27,8 +27,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tmscal.control.ocp import OCP, Bounds, Cost, operating_points  # noqa: E402
-from tmscal.control.ocp_bounds import full_box, ocp_box  # noqa: E402
+from tmscal.control.ocp import OCP, Cost, operating_points  # noqa: E402
+from tmscal.control.ocp_bounds import bounds_of, full_box, ocp_box  # noqa: E402
 from tmscal.data import store  # noqa: E402
 from tmscal.models.reference import ModelRef, resolve_model  # noqa: E402
 from tmscal.ocp_assessment import THESIS_LIMITS, CasesSpec, pick_cases  # noqa: E402
@@ -73,7 +73,7 @@ def main() -> None:
     cases = {c.name: c for c in pick_cases(ds, CasesSpec(), "heat_pumping")}
     full = full_box(model, THESIS_LIMITS, plant)
     trusted, _ = ocp_box(model, full, res.trusted.box if res.trusted else None, 0.05)
-    boxes = {"plant": Bounds.from_names(model, full), "trusted": Bounds.from_names(model, trusted)}
+    boxes = {"plant": bounds_of(model, full), "trusted": bounds_of(model, trusted)}
     scale = {n: hi - lo for n, (lo, hi) in full.items() if n in model.input_names}
     cost = Cost(track={"T_1": 1.0}, moves={n: 10.0 for n in model.input_names}, scale=scale)
     T1 = 120.0 if args.quick else 300.0

@@ -23,7 +23,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from tmscal.control.ocp import OCP, Bounds, Cost, choose_ocp_substeps, evaluate_cost, operating_points
-from tmscal.control.ocp_bounds import actuator_states, check_input_box, full_box, ocp_box
+from tmscal.control.ocp_bounds import actuator_states, bounds_of, check_input_box, full_box, ocp_box
 from tmscal.data import store as S
 from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model
@@ -261,7 +261,7 @@ def _setup(model: Model, limits: dict, plant: Model, trusted_box, margin: float)
     full = full_box(model, limits, plant)
     trusted, narrowed = ocp_box(model, full, trusted_box, margin)
     return Setup(model, {"trusted": trusted, "plant": full},
-                 {"trusted": Bounds.from_names(model, trusted), "plant": Bounds.from_names(model, full)}, narrowed)
+                 {"trusted": bounds_of(model, trusted), "plant": bounds_of(model, full)}, narrowed)
 
 
 @dataclass

@@ -295,21 +295,19 @@ class WarmStart:
     def shifted(self, ocp: "OCP", steps: int = 1) -> "WarmStart":
         """Shifted by ``steps`` intervals (for the next receding-horizon step): each node's values move
         ``steps`` nodes earlier, the last interval's are repeated at the end."""
-        nb, N = ocp.nx + ocp.nu, ocp.N
-        ng_k = ocp.nx + ocp.n_yc
+        nb, N, nx = ocp.nx + ocp.nu, ocp.N, ocp.nx
 
-        def shift_blocks(v, head, width, tail):
-            blocks = v[head : head + N * width].reshape(N, width)
-            blocks = np.vstack([blocks[steps:], np.repeat(blocks[-1:], steps, axis=0)])
-            return np.concatenate([v[:head], blocks.ravel(), v[head + N * width :]]) if tail else np.concatenate([v[:head], blocks.ravel()])
-
-        def shift_w(v):
+        def shift_w(v):  # [x_k u_k] blocks, then x_N: the last block becomes [x_N u_{N-1}]
             blocks = v[: N * nb].reshape(N, nb)
             last = v[N * nb :]
-            new_blocks = np.vstack([blocks[steps:], np.repeat(np.r_[last, blocks[-1, ocp.nx :]][None, :], steps, axis=0)])
-            return np.r_[new_blocks.ravel(), last]
+            tail = np.repeat(np.r_[last, blocks[-1, nx:]][None, :], steps, axis=0)
+            return np.r_[np.vstack([blocks[steps:], tail]).ravel(), last]
 
-        return WarmStart(shift_w(self.w), shift_w(self.lam_x), shift_blocks(self.lam_g, ocp.nx, ng_k, False))
+        def shift_g(v):  # the initial-state rows, then one block per interval
+            blocks = v[nx:].reshape(N, ocp.ng_k)
+            return np.r_[v[:nx], np.vstack([blocks[steps:], np.repeat(blocks[-1:], steps, axis=0)]).ravel()]
+
+        return WarmStart(shift_w(self.w), shift_w(self.lam_x), shift_g(self.lam_g))
 
 
 @dataclass(kw_only=True)

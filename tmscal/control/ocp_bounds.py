@@ -9,7 +9,9 @@ drove a coolant node 75 K below the evaporator that cools it. So by default an O
 
 (:func:`ocp_box`), each interval of the training box widened by ``margin`` times its width on
 either side. Inputs, states (temperatures) and algebraic outputs (flows) are all boxed this way;
-an actuator-lag state ``<u>_act`` is not (it follows its bounded command).
+an actuator state (``<u>_act``, or one the model's ``meta["actuator_states"]`` names) takes its
+command's box (:func:`with_actuator_boxes`): a lag of a command inside a box stays inside it, and
+the OCP scales the state by it (a pump's speed in rpm left unscaled cost 2.7x the iterations).
 
 Limits are given by channel name or ``fnmatch`` pattern (``"T_*"``); an exact name wins over a
 pattern, and among patterns the first listed. The plant's own input bounds (valves 0–1, pumps
@@ -88,9 +90,19 @@ def _f(v: float) -> str:
     return "-inf" if v == -math.inf else "inf" if v == math.inf else f"{v:.4g}"
 
 
+def with_actuator_boxes(model: Model, box: dict) -> dict:
+    """``box`` with each actuator state boxed as its command."""
+    out = dict(box)
+    for k, i in actuator_states(model).items():
+        if model.input_names[i] in box:
+            out[model.state_names[k]] = box[model.input_names[i]]
+    return out
+
+
 def bounds_of(model: Model, box: dict) -> Bounds:
-    """:class:`~tmscal.control.ocp.Bounds` of ``model`` within ``box`` (and the model's own bounds)."""
-    return Bounds.from_names(model, box)
+    """:class:`~tmscal.control.ocp.Bounds` of ``model`` within ``box`` (and the model's own bounds),
+    actuator states boxed as their commands."""
+    return Bounds.from_names(model, with_actuator_boxes(model, box))
 
 
 # --- the check over the input box -------------------------------------------------------------
