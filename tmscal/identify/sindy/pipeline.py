@@ -728,6 +728,11 @@ class SindyKind:
     def save(self, res: SindyResult, artifacts) -> None:
         for g, m in res.final.items():
             m.save(artifacts / ("model.json" if g is None else f"model-{g}.json"))
+        # the candidates not selected too, as fitted on train (a controller may want the global model of a switched run)
+        for sel in res.candidates:
+            if sel is not res.selected:
+                for g, m in sel.models.items():
+                    m.save(artifacts / "candidates" / sel.kind / ("model.json" if g is None else f"model-{g}.json"))
 
 
 SINDY = RN.register_kind(SindyKind())
