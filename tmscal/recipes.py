@@ -29,7 +29,7 @@ from tmscal.errors import ConfigError, NotFoundError
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy")
+KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy", "tmscal.identify.greybox")
 
 
 class Section(BaseModel):

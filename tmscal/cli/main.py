@@ -48,7 +48,7 @@ def _root(
 
 def _register() -> None:
     # Each command module adds itself to `app` / `datasets_app` on import.
-    from tmscal.cli import datasets, datasets_make, identify, ingest, quickstart, report, validate  # noqa: F401
+    from tmscal.cli import datasets, datasets_make, engines, identify, ingest, quickstart, report, validate  # noqa: F401
 
 
 def run(argv: list[str] | None = None) -> int:

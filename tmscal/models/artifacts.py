@@ -367,7 +367,7 @@ class ModelRecord:
 
 _MODEL_KINDS: dict[str, Callable[[ModelRecord], Model]] = {}
 
-MODEL_KINDS = {"sindy": "tmscal.identify.sindy_model:model_from_record"}
+MODEL_KINDS = {"sindy": "tmscal.identify.sindy_model:model_from_record", "dyno": "tmscal.plants.dyno:model_from_record"}
 """Builders of the shipped model kinds, ``kind -> "module:function"``, imported on first use, so
 :func:`load_model` rebuilds any of them in a fresh process without a prior import."""
 

@@ -147,8 +147,8 @@ GREYBOX_PARAMS = list(PARAMS)
 EFFECT_PARAMS = {
     "m_pipe_c": (6.0, "kg", "coolant in each of the supply and return pipes (about 6 m of DN32 hose)"),
     "m_pipe_o": (1.5, "kg", "oil in each of the supply and return pipes (about 3 m of DN20 hose)"),
-    "UA_pipe_c": (0.020, "kW/K", "heat loss of each coolant pipe to the room (lightly insulated)"),
-    "UA_pipe_o": (0.010, "kW/K", "heat loss of each oil pipe to the room"),
+    "UA_pipe_c": (0.004, "kW/K", "heat loss of each coolant pipe to the room (lagged hose, about 0.7 W/(m K))"),
+    "UA_pipe_o": (0.0015, "kW/K", "heat loss of each oil pipe to the room (lagged hose, about 0.5 W/(m K))"),
     "T_room": (25.0, "degC", "test-cell room temperature"),
     "tau_valve": (4.0, "s", "mixing-valve actuator lag"),
     "tau_tc": (3.0, "s", "thermocouple lag"),
@@ -573,4 +573,42 @@ def bypass_for_setpoints(model: Model, T_sp, Q_ht, d, p=None) -> tuple[np.ndarra
         x, g = z[:model.nx], z[model.nx:]
         if physical(model, x, d) and np.max(np.abs(model.rhs(x, np.r_[g, Q], d, p))) < 1e-6:
             return g, x
-    raise SolverError(f"dyno: no steady state holding {list(T_sp)} degC at Q_ht = {Q.tolist()}, d = {d.tolist()}")
+    return _bypass_by_bisection(model, np.asarray(T_sp, dtype=float), Q, d, p)
+
+
+def _bypass_by_bisection(model: Model, T_sp, Q, d, p, sweeps: int = 6):
+    """Fallback of :func:`bypass_for_setpoints`: each loop's γ by Brent's method on its steady outlet
+    (which rises with γ) with the other loop's held, sweeping until both settle. A setpoint outside
+    what γ in [0, 1] reaches is an error."""
+    from scipy.optimize import brentq
+
+    i_out = [model.output_names.index(f"T_eng_out_{l}") for l in LOOPS]
+    g = np.array([0.5, 0.5])
+
+    def outlet(j, gj):
+        gg = g.copy()
+        gg[j] = gj
+        u = np.r_[gg, Q]
+        return model.output(steady_state(model, u, d, p), u, d, p)[i_out[j]] - T_sp[j]
+
+    for _ in range(sweeps):
+        before = g.copy()
+        for j in range(2):
+            lo, hi = outlet(j, 0.0), outlet(j, 1.0)
+            if lo > 0 or hi < 0:
+                raise SolverError(f"dyno: no steady state holding {T_sp.tolist()} degC at Q_ht = {Q.tolist()}, d = "
+                                  f"{d.tolist()}: loop {LOOPS[j]} reaches {lo + T_sp[j]:.1f}..{hi + T_sp[j]:.1f} degC over γ in [0, 1]")
+            g[j] = brentq(lambda gj: outlet(j, gj), 0.0, 1.0, xtol=1e-10)
+        if np.max(np.abs(g - before)) < 1e-8:
+            break
+    u = np.r_[g, Q]
+    return g, steady_state(model, u, d, p)
+
+
+def model_from_record(record) -> Model:
+    """Rebuild a saved dyno model (``save_model(..., kind="dyno", build={"effects": ...})``) from its artifact."""
+    effects = Effects(**record.build.get("effects", Effects.none().to_dict()))
+    params = dict(zip((s.name for s in record.params), (float(v) for v in record.p)))
+    model = dyno_model(params, effects)
+    model.meta.update(record.meta)
+    return model

@@ -6,8 +6,8 @@ Cases (``campaign`` attribute):
   4500 rpm × 40, 90, 140 N·m), each a sequence of :data:`HOLDS_PER_POINT` holds of
   :data:`HOLD_S` s. Every hold draws both bypass ratios, both heater powers and the cooling
   water (temperature and both flows), keeping draws whose steady engine outlets lie in a test
-  cell's range; the rig's controller (a PI on each bypass ratio over the steady-state
-  feedforward, as a test cell holds its temperatures) settles the loops at those outlets. Varying γ, heater power and cooling water at fixed ``(N, L)`` is what
+  cell's range; the rig's controller (a proportional trim of each bypass ratio over the
+  steady-state feedforward, as a test cell holds its temperatures) settles the loops at those outlets. Varying γ, heater power and cooling water at fixed ``(N, L)`` is what
   separates the engine's heat-transfer from its heat-rejection parameters (at fixed settings
   they are collinear).
 * ``transient``: :data:`TRANSIENT_SEGMENTS` open-loop segments at constant engine speed and
@@ -52,14 +52,13 @@ VALIDATION_CASES = 3
 VALIDATION_S = 2400
 GAMMA_LIMITS = (0.05, 0.95)
 """The rig controller's bypass-ratio limits (Remark IV.1)."""
-PI_AUTHORITY_K = 20.0
-"""The rig controller's proportional gain is ``Kp = 1 / (|T_ht − T_hex| + 20 K)`` per K: the
-heater and exchanger outlets it mixes (measured) are the valve's immediate authority over the
-mixed temperature, the 20 K stand for its slow (integrating) authority over the loop at a
-crossover of about 0.02 rad/s, so the loop crosses over there at every operating point."""
-PI_TI_S = 300.0
-"""Its integral time, s; the integrator restarts at every change of setting (the feedforward is
-the plant's own steady state, so the integral only trims)."""
+P_AUTHORITY_K = 10.0
+"""The rig controller: a proportional trim of each bypass ratio over the plant's own steady-state
+feedforward (exact, so no integrator is needed and none adds a slow mode), with gain
+``Kp = 1 / (|T_ht − T_hex| + 10 K)`` per K: the heater and exchanger outlets it mixes
+(measured) are the valve's immediate authority over the mixed temperature, the 10 K stand for
+its slow authority over the loop at a crossover of about 0.04 rad/s, so the loop crosses over
+there at every operating point."""
 RESOLUTION_K = 2.0**-7
 """Logger resolution of temperatures (about 0.008 K)."""
 RESOLUTION_FLOW = 2.0**-10
@@ -70,7 +69,7 @@ SETTLED_K_PER_S = 2e-3
 """A hold has settled when none of :data:`SLOW_STATES` moves faster at its end (the fluid volumes
 in the exchangers follow the controller's trim of the valve within seconds)."""
 SLOW_STATES = ("T_eng_out_c", "T_eng_out_o", "T_eng1", "T_eng2", "T_coil_c", "T_coil_o")
-PI_FILTER_S = 10.0
+P_FILTER_S = 10.0
 """The rig controller filters its measurement through a first-order lag of this time constant."""
 
 
@@ -192,7 +191,7 @@ def _validation_spec(index, seed, k, params, effects, realism, plant) -> CaseSpe
     change = np.flatnonzero(np.r_[True, np.any(np.diff(np.column_stack([d, Q, T_sp]), axis=0) != 0, axis=1)])
     for a, b in zip(change, np.r_[change[1:], n_t]):
         u[a:b, :2] = _feedforward(plant, T_sp[a], Q[a], d[a])
-    _, x0 = D.bypass_for_setpoints(plant, T_sp[0], Q[0], d[0])
+    x0 = D.steady_state(plant, u[0], d[0])
     return CaseSpec(index, seed, "validation", f"case{index:02d}-validation-{k}", params, effects, realism, d, u, T_sp, x0)
 
 
@@ -228,28 +227,20 @@ def simulate_case(spec: CaseSpec) -> dict:
     Y = np.empty((n_t, plant.ny))
     U = spec.u.copy()
     x = spec.x0.copy()
-    integ = np.zeros(2)
-    a_f = np.exp(-D.DT / PI_FILTER_S)
+    a_f = np.exp(-D.DT / P_FILTER_S)
     y_f = None
     i_out = [plant.output_names.index(f"T_eng_out_{l}") for l in D.LOOPS]
     i_auth = [(plant.output_names.index(f"T_ht_{l}"), plant.output_names.index(f"T_hex_{l}")) for l in D.LOOPS]
     for k in range(n_t):
         X[k] = x
-        if k and (np.any(spec.u[k] != spec.u[k - 1]) or (spec.T_sp is not None and np.any(spec.T_sp[k] != spec.T_sp[k - 1]))):
-            integ[:] = 0.0
         y_now = np.asarray(plant.h(x, U[k], spec.d[k], p)).reshape(-1)
         if spec.T_sp is not None:
             y_m = y_now[i_out] + eps_T[k, i_out]
             y_f = y_m if y_f is None else a_f * y_f + (1 - a_f) * y_m
             e = spec.T_sp[k] - y_f
             for j, l in enumerate(D.LOOPS):
-                kp = 1.0 / (abs(y_now[i_auth[j][0]] - y_now[i_auth[j][1]]) + PI_AUTHORITY_K)
-                ki = kp / PI_TI_S
-                g = spec.u[k, j] + kp * e[j] + integ[j]
-                g_sat = min(max(g, GAMMA_LIMITS[0]), GAMMA_LIMITS[1])
-                if g == g_sat or (g > g_sat) != (e[j] > 0):  # conditional integration (anti-windup)
-                    integ[j] += ki * e[j] * D.DT
-                U[k, j] = g_sat
+                kp = 1.0 / (abs(y_now[i_auth[j][0]] - y_now[i_auth[j][1]]) + P_AUTHORITY_K)
+                U[k, j] = min(max(spec.u[k, j] + kp * e[j], GAMMA_LIMITS[0]), GAMMA_LIMITS[1])
         x_next, y = both(x, U[k], spec.d[k], p)
         Y[k] = np.asarray(y).reshape(-1)
         x = np.asarray(x_next).reshape(-1)
@@ -266,10 +257,11 @@ def simulate_case(spec: CaseSpec) -> dict:
         cols[name] = U[:, j]
     cols["N"], cols["L"] = spec.d[:, 0], spec.d[:, 1]
     cols["W_cw_c"], cols["W_cw_o"] = spec.d[:, 3] * (1 + eps_W[:, 2]), spec.d[:, 4] * (1 + eps_W[:, 3])
-    for names, step in (([*D.TEMPERATURES, "T_cw_in"], RESOLUTION_K), ([*D.FLOWS, "W_cw_c", "W_cw_o"], RESOLUTION_FLOW),
-                        (["gamma_c", "gamma_o"], RESOLUTION_GAMMA)):
-        for name in names:
-            cols[name] = np.round(cols[name] / step) * step
+    if r.noise_T > 0 or r.noise_flow > 0:  # noise-free data (--noise 0) is logged exactly
+        for names, step in (([*D.TEMPERATURES, "T_cw_in"], RESOLUTION_K), ([*D.FLOWS, "W_cw_c", "W_cw_o"], RESOLUTION_FLOW),
+                            (["gamma_c", "gamma_o"], RESOLUTION_GAMMA)):
+            for name in names:
+                cols[name] = np.round(cols[name] / step) * step
     attrs = {"campaign": spec.campaign, "label": spec.label, "samples": n_t, "duration_s": float(n_t - 1), **spec.attrs}
     if spec.campaign == "steady":
         core = [plant.state_names.index(s) for s in SLOW_STATES]
@@ -382,8 +374,8 @@ def make_dyno(seed: int = 0, perturb: float = 0.0, ideal: bool = False, noise: f
         "effects": spec0.effects.to_dict(),
         "realism": asdict(spec0.realism),
         "fluids": {k: {"fluid": D.FLUID_OF[k], "T_ref_degC": D.T_REF[k]} for k in D.FLUID_OF},
-        "controller": {"kind": "PI on each bypass ratio over the steady-state feedforward, Kp = 1/(|T_ht - T_hex| + authority)",
-                       "authority_K": PI_AUTHORITY_K, "Ti_s": PI_TI_S, "filter_s": PI_FILTER_S,
+        "controller": {"kind": "P on each bypass ratio over the steady-state feedforward, Kp = 1/(|T_ht - T_hex| + authority)",
+                       "authority_K": P_AUTHORITY_K, "filter_s": P_FILTER_S,
                        "gamma_limits": list(GAMMA_LIMITS)},
         "integrator": {"method": "rk4", "substeps": D.SUBSTEPS, "dt_s": D.DT},
         "plant_params": {k: {"value": v, "unit": units[k]} for k, v in spec0.params.items()},
