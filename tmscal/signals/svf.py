@@ -72,9 +72,12 @@ def svf(signal, lam: float, order: int, dt: float, hold: str = "foh", deviation:
     if hold not in HOLDS:
         raise ConfigError(f"svf: hold must be one of {HOLDS}, got {hold!r}")
     x = np.asarray(signal, dtype=float)
-    if deviation:
-        x = x - x[0]
-    return np.column_stack([lfilter(b, a, x) for b, a in _coefficients(float(lam), int(order), float(dt), hold)])
+    coef = _coefficients(float(lam), int(order), float(dt), hold)
+    out = np.column_stack([lfilter(b, a, x - x[0]) for b, a in coef])
+    if not deviation and x[0] != 0:  # the first value as a step at t = 0, exact with a hold (not a ramp from zero)
+        step = np.full(x.size, x[0])
+        out += np.column_stack([lfilter(b, a, step) for b, a in _coefficients(float(lam), int(order), float(dt), "zoh")])
+    return out
 
 
 def burn_in(lam: float, order: int, dt: float, factor: float = 5.0) -> int:

@@ -116,13 +116,15 @@ def heat_rejection_given(g, C_c, C_o, s: EngineSteady) -> tuple[np.ndarray, np.n
     return a, A @ a - y
 
 
-def fit_steady(s: EngineSteady, C_c: float, C_o: float, conductances: dict) -> ParamFit:
+def fit_steady(s: EngineSteady, C_c: float, C_o: float, conductances: dict, prior_sd: float | None = PRIOR_SD) -> ParamFit:
     """The 13 steady-state parameters.
 
     The heat-rejection coefficients enter linearly once the conductances are fixed, so the five
     conductances are searched first with the coefficients eliminated (variable projection,
     bounded least squares from a grid of starts around ``conductances``); all 13 are then
-    polished together from there with the exact Jacobian, which gives the intervals.
+    polished together from there with the exact Jacobian, which gives the intervals. With
+    ``prior_sd`` both fits add the noise-scaled prior of :func:`~tmscal.identify.greybox.lsq.fit`
+    about ``conductances`` (None: the plain least squares).
     """
     base = np.array([conductances[k] for k in CONDUCTANCES])
 
@@ -130,14 +132,15 @@ def fit_steady(s: EngineSteady, C_c: float, C_o: float, conductances: dict) -> P
         return heat_rejection_given(g, C_c, C_o, s)[1]
 
     grid = [base * np.array([a, a, b, b, 1.0]) for a in (0.2, 1.0, 5.0) for b in (0.2, 1.0, 5.0)]
-    vp = fit(projected, "3-point", grid, (1e-9, CONDUCTANCE_MAX), [*CONDUCTANCES], max_nfev=200, prior=(base, PRIOR_SD))
+    vp = fit(projected, "3-point", grid, (1e-9, CONDUCTANCE_MAX), [*CONDUCTANCES], max_nfev=200,
+             prior=None if prior_sd is None else (base, prior_sd))
     g = vp.value if vp.success or np.all(np.isfinite(vp.value)) else base
     a, _ = heat_rejection_given(g, C_c, C_o, s)
     res, jac = steady_functions(s, C_c, C_o)
     lo = np.r_[[0.0] * 5, [-np.inf] * 8]
     hi = np.r_[[CONDUCTANCE_MAX] * 5, [np.inf] * 8]
     x0 = np.r_[g, a]
-    out = fit(res, jac, [x0], (lo, hi), [*SS_PARAMS], prior=(np.r_[base, a], PRIOR_SD))
+    out = fit(res, jac, [x0], (lo, hi), [*SS_PARAMS], prior=None if prior_sd is None else (np.r_[base, a], prior_sd))
     out.starts = vp.starts
     return out
 

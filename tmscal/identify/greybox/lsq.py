@@ -106,8 +106,7 @@ def identifiability(J: np.ndarray, theta: np.ndarray, names: Sequence[str]) -> I
         for i in members:
             ok[names[i]] = False
     pairs = []
-    G = Js.T @ Js
-    cov = np.linalg.pinv(G)
+    cov = np.linalg.pinv(Js.T @ Js)
     d = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
     corr = cov / np.outer(d, d)
     for i in range(len(names)):
@@ -164,13 +163,22 @@ class ParamFit(SolveResult):
                 "starts": self.starts, "identifiability": self.identifiability.to_dict()}
 
 
+def scaled_inverse(J: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``(JᵀJ)⁺`` computed on the relative Jacobian ``J·diag(|θ|)`` and scaled back: parameters of very
+    different sizes (``a3`` of 1e-5 beside ``a0`` of 1) would otherwise lose their small directions
+    to the pseudo-inverse's cut-off."""
+    s = np.where(np.asarray(theta) != 0, np.abs(theta), 1.0)
+    Js = np.asarray(J) * s
+    return np.linalg.pinv(Js.T @ Js) * np.outer(s, s)
+
+
 def intervals(J: np.ndarray, r: np.ndarray, theta: np.ndarray, names: Sequence[str]):
     """Covariance, 95 % half-widths, ``σ²``, degrees of freedom and identifiability at an optimum."""
     m, p = J.shape
     dof = max(m - p, 1)
     sigma2 = float(r @ r) / dof
     ident = identifiability(J, theta, names)
-    cov = sigma2 * np.linalg.pinv(J.T @ J)
+    cov = sigma2 * scaled_inverse(J, theta)
     half = stats.t.ppf(0.975, dof) * np.sqrt(np.clip(np.diag(cov), 0.0, None))
     half = np.array([h if ident.identifiable[n] else np.inf for h, n in zip(half, names)])
     return cov, half, sigma2, dof, ident
@@ -228,7 +236,9 @@ def fit(residual: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.nda
     lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), (len(names),)) for b in bounds)
     best, n_iter = None, 0
     for s in starts:
-        inside = np.where(np.isfinite(lo), lo + 1e-9 * np.maximum(1.0, np.abs(lo)), lo)  # strictly feasible
+        finite = np.isfinite(lo)
+        inside = lo.copy()
+        inside[finite] = lo[finite] + 1e-9 * np.maximum(1.0, np.abs(lo[finite]))  # strictly feasible
         x0 = np.clip(np.asarray(s, dtype=float), inside, hi)
         try:
             sol = least_squares(residual, x0, jac=jacobian, bounds=(lo, hi), method="trf", x_scale=x_scale,

@@ -32,7 +32,7 @@ from tmscal.identify.greybox import exchanger as X
 from tmscal.identify.greybox import heater as H
 from tmscal.identify.greybox.loop import STEADY_PARAMS as LOOP_PARAMS
 from tmscal.identify.greybox.loop import fit_loop, loop_functions
-from tmscal.identify.greybox.lsq import ParamFit
+from tmscal.identify.greybox.lsq import ParamFit, identifiability
 from tmscal.identify.greybox.recipe import GreyboxRecipe
 from tmscal.identify.greybox.steady import SteadyPoint, detect
 from tmscal.models.protocol import Model
@@ -115,8 +115,9 @@ class _Run:
             s.wall_s = time.perf_counter() - t0
             self.steps.append(s)
 
-    def warn(self, code: str, message: str) -> None:
-        self.warnings.append((code, message))
+    def warn(self, code: str, message: str, params: tuple = ()) -> None:
+        """A warning; ``params``: the parameters it concerns (a later joint refinement of them covers it)."""
+        self.warnings.append((code, message, tuple(params)))
 
     def take(self, fit: ParamFit, suffix: str = "", *, bounds=None, start: dict | None = None, step: str = "") -> None:
         """Record ``fit``'s values as parameters ``name + suffix``. A value at one of ``bounds`` is not
@@ -134,7 +135,8 @@ class _Run:
                 stand_in = (start or {}).get(key, float(v) if np.isfinite(v) else float("nan"))
                 self.params[key] = stand_in
                 what = f"ran into its bound {at[0]:g}" if at else f"is {v}"
-                self.warn("parameter_at_bound", f"{step}: {key} {what}: the data do not determine it; {stand_in:g} stands in")
+                self.warn("parameter_at_bound", f"{step}: {key} {what}: the data do not determine it; {stand_in:g} stands in",
+                          (key,))
         if not fit.success:
             self.warn("fit_not_converged", f"{step}: {fit.status} ({fit.message})")
 
@@ -258,7 +260,7 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
                         run.warn("exchanger_mass_implausible",
                                  f"exchanger {l}: the filtered regression gave 1/{key} = {inv_fit.value[0]:.3g} "
                                  f"(outside {X.MASS_RANGE[0]:g}..{X.MASS_RANGE[1]:g} kg); the start "
-                                 f"{start[f'{key}_{l}']:g} kg stands in")
+                                 f"{start[f'{key}_{l}']:g} kg stands in", (f"{key}_{l}",))
                 s.detail = {k: v.to_dict() for k, v in fits.items()}
                 s.findings = [f"{k}: {run.params[f'{k}_{l}']:.4g} ± {run.ci95[f'{k}_{l}']:.2g} kg" for k in fits]
         advance(1)
@@ -500,10 +502,11 @@ def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, C) -> d
         if not res.success:
             run.warn("refinement_not_converged", f"joint refinement: {res.status} ({res.message}); the two-step estimates are kept")
         if keep:
-            cov = res.covariance()
-            half = 1.959964 * np.sqrt(np.clip(np.diag(cov), 0, None))
+            half = res.ci95()
+            seen = identifiability(res.jacobian[:, : len(free)], res.p, free).identifiable
             for k, v, h in zip(free, res.p, half):
-                run.params[k], run.ci95[k] = float(v), float(h)
+                run.params[k], run.ci95[k] = float(v), float(h) if seen[k] else float("inf")
+                run.identifiable[k] = bool(seen[k])
     return info
 
 

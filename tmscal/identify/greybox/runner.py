@@ -110,8 +110,8 @@ def run_greybox(recipe: GreyboxRecipe, ctx):
         return m, whole.document(res, m), {"name": res.dataset.name, "sha256": res.dataset.content_sha256()}
     res = identify(recipe, store_dir=ctx.store, progress=ctx.progress)
     refined = set(res.refine["free"]) if res.refine and res.refine.get("kept") else set()
-    for code, message in res.warnings:
-        covered = code == "parameter_at_bound" and any(f" {k} " in message for k in refined)
+    for code, message, params in res.warnings:
+        covered = bool(params) and set(params) <= refined  # the joint refinement determined them after all
         kept = code in INFORMATIONAL and bool(refined)
         ctx.warn(code, message + (" (then refined jointly)" if covered else ""), degrades=not (covered or kept))
     m = metrics(res)
