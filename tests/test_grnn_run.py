@@ -117,3 +117,20 @@ def test_excitation_dataset_closes_its_heat_balance():
     assert ds.provenance["command_line"].startswith("tmscal datasets make hetv --cases 2 --seed 0")
     u = ds.table[hetv.ACTUATORS].to_numpy()
     assert u[:, 0].min() >= 0.4 * hetv.N_FAN_MAX and u[:, 1].min() >= 0.35 * hetv.N_PUMP_MAX
+
+
+def test_reports_render_in_a_browser(grnn_run, tmp_path):
+    from browser import assert_renders_cleanly
+
+    from tmscal.cli.main import run
+
+    _, _, grnn_dir, _ = grnn_run
+    page = assert_renders_cleanly(grnn_dir / "index.html")
+    assert page.n_svg >= 2 and "Fig. S3(b)" in page.text  # the scatter and the LOO scan
+    for plant, extra in (("hetv-bench", ["--points", "200"]), ("hetv", ["--cases", "1", "--duration", "120"])):
+        code = run(["datasets", "make", plant, *extra, "--dataset", f"{plant}-mini", "--store", str(tmp_path / "store"),
+                    "--out", str(tmp_path / "reports"), "--quiet"])
+        assert code == 0
+        page = assert_renders_cleanly(tmp_path / "reports" / f"datasets-make-{plant}-mini" / "latest" / "index.html")
+        assert page.n_svg >= 2
+    assert "Fig. S7" in page.text and "Table S6" in page.text

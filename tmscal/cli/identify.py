@@ -12,6 +12,6 @@ from tmscal.cli.main import app
 @app.command()
 def identify(recipe: Path = O.Recipe, dataset: str = O.Dataset, set_: list[str] = O.Set, out: Path = O.Out,
              quiet: bool = O.Quiet, jobs: int = O.Jobs, scheduler: str = O.Scheduler, store: Path = O.Store) -> int:
-    """Identify a model from a dataset (recipe kinds: sindy)."""
+    """Identify a model from a dataset (recipe kinds: sindy, grnn)."""
     return run_recipe("identify", recipe, dataset=dataset, overrides=set_, out=out, quiet=quiet, jobs=jobs,
                       scheduler=scheduler, store=store)
