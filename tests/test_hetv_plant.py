@@ -123,3 +123,21 @@ def test_heat_map_outputs_are_the_bench_map_at_each_outlet():
     np.testing.assert_allclose([y[k] for k in HB.OUTPUTS], expected, rtol=1e-12)
     assert y["Q_high"] == pytest.approx(sum(expected[:3]))
     assert y["Q_low"] == pytest.approx(expected[3] + expected[4] + 10 + 11 + 20 + 25)
+
+
+def test_linearised_plant_is_stable_and_cooling_lowers_the_radiator_temperatures():
+    from tmscal.models.linearise import equilibrium, linearise
+
+    model = hetv.hetv_model()
+    u = np.array([3500.0, 3000.0, 3000.0])
+    d = np.array([45.0, 101.325, 40.0, 1500.0, 3800.0, 12.0, 12.0, 20.0, 25.0])
+    x_guess = hetv.initial_state(model, 45.0, u)
+    x0 = equilibrium(model, x_guess, list(range(model.nx)), u, d)
+    assert np.max(np.abs(model.rhs(x0, u, d))) < 1e-6
+    lin = linearise(model, x0, u, d)
+    assert np.max(np.linalg.eigvals(lin.A).real) < 0
+    G = lin.D - lin.C @ np.linalg.solve(lin.A, lin.B)  # steady-state gains, outputs x inputs
+    i_hin, i_lout, i_fan = (model.output_names.index(k) for k in ("T_high_in", "T_low_out", "P_fan"))
+    assert G[i_hin, 0] < 0 and G[i_lout, 0] < 0  # more fan: cooler radiators
+    assert G[i_hin, 1] < 0 and G[i_lout, 2] < 0  # more coolant flow: cooler radiator inlet and LT outlet
+    assert G[i_fan, 0] > 0 and abs(G[i_fan, 1]) < 1e-3 * G[i_fan, 0]  # the pump only warms the fans' inlet air
