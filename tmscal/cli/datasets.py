@@ -79,10 +79,13 @@ def show(name: str = typer.Argument(..., help="Dataset name."), store_dir: Path 
         raise ArtifactError(f"{path / 'data.parquet'}: holds {len(stats)} cases, dataset.json lists {len(meta['cases'])}; the dataset is damaged")
     dt = meta.get("dt")
     out.print(f"[bold]{safe(meta['name'])}[/bold]  {safe(path)}")
-    out.print(
-        f"{len(meta['cases'])} case(s), {meta.get('n_samples', sum(s for s, _ in stats))} samples, "
-        f"{sum(d for _, d in stats):g} s in all, " + ("not uniformly sampled" if dt is None else f"every {dt:g} s")
-    )
+    if prov.get("layout") == "points":  # a campaign of steady points, one case each
+        out.print(f"{len(meta['cases'])} steady points (one case and one sample each; not a time series)")
+    else:
+        out.print(
+            f"{len(meta['cases'])} case(s), {meta.get('n_samples', sum(s for s, _ in stats))} samples, "
+            f"{sum(d for _, d in stats):g} s in all, " + ("not uniformly sampled" if dt is None else f"every {dt:g} s")
+        )
     if meta.get("content_sha256"):
         out.print(f"content sha256 {safe(meta['content_sha256'])}")
 
@@ -100,13 +103,17 @@ def show(name: str = typer.Argument(..., help="Dataset name."), store_dir: Path 
     out.print(channels)
 
     attrs = list(dict.fromkeys(k for c in meta["cases"] for k in c if k not in ("label", "source", "samples", "duration_s")))
-    cases = Table(title="cases")
-    for col in ("case", "label", "source", "samples", "duration (s)", *attrs):
-        cases.add_column(safe(col), overflow="fold")
-    for i, (c, (n, d)) in enumerate(zip(meta["cases"], stats)):
-        cases.add_row(str(i), safe(c.get("label", "")), safe(c.get("source", "")), safe(n), safe(f"{d:g}" if isinstance(d, (int, float)) else d),
-                      *(safe(c.get(a, "")) for a in attrs))
-    out.print(cases)
+    if prov.get("layout") == "points" and not attrs:  # a campaign of steady points: no table of a thousand one-sample cases
+        labels = [c.get("label", "") for c in meta["cases"]]
+        out.print(f"cases: {safe(labels[0])} … {safe(labels[-1])}, one steady point each")
+    else:
+        cases = Table(title="cases")
+        for col in ("case", "label", "source", "samples", "duration (s)", *attrs):
+            cases.add_column(safe(col), overflow="fold")
+        for i, (c, (n, d)) in enumerate(zip(meta["cases"], stats)):
+            cases.add_row(str(i), safe(c.get("label", "")), safe(c.get("source", "")), safe(n),
+                          safe(f"{d:g}" if isinstance(d, (int, float)) else d), *(safe(c.get(a, "")) for a in attrs))
+        out.print(cases)
 
     counts = [(_get(gaps, k, "gaps"), _get(gaps, k, "samples")) for k in gaps]
     if counts and all(isinstance(a, int) and isinstance(b, int) for a, b in counts):
