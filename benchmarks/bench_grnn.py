@@ -39,11 +39,11 @@ def r2(y, p):
 
 
 def ours(E, Q, fit, test, per_output=False):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     m = GRNNRegressor(per_output=per_output).fit(E[fit], Q[fit])
-    fit_s = time.perf_counter() - t0
+    fit_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     P = m.predict(E[test])
-    return fit_s, r2(Q[test], P), np.sqrt(np.mean((P - Q[test]) ** 2, axis=0)), m
+    return (fit_s, cpu_s), r2(Q[test], P), np.sqrt(np.mean((P - Q[test]) ** 2, axis=0)), m
 
 
 def main():
@@ -72,24 +72,25 @@ def main():
         if args.peer_points:
             pfit = np.random.default_rng(0).choice(fit, size=args.peer_points, replace=False)
         warnings.filterwarnings("ignore", category=FutureWarning)  # statsmodels' own note on its random state
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         kr = KernelReg(Q[pfit, j], E[pfit], var_type="c" * 5, reg_type="lc", bw="cv_ls")
-        peer_fit_s = time.perf_counter() - t0
+        peer_fit_s = (time.perf_counter() - t0, time.process_time() - c0)
         pred, _ = kr.fit(E[test])
         pr2 = float(r2(Q[test, j], pred))
         prmse = float(np.sqrt(np.mean((pred - Q[test, j]) ** 2)))
         label = f"statsmodels KernelReg lc/cv_ls, {args.output} only" + (f" ({args.peer_points} fit points)" if args.peer_points else "")
         rows.append((label, peer_fit_s, None, None))
     print()
-    print(f"{'method':62s} {'fit s':>9s} {args.output + ' R2':>10s} {args.output + ' RMSE kW':>14s} {'min R2 (5)':>11s} {'max RMSE (5)':>13s}")
-    for label, s, r, e in rows:
+    print(f"{'method':62s} {'fit s':>9s} {'CPU s':>9s} {args.output + ' R2':>10s} {args.output + ' RMSE kW':>14s} "
+          f"{'min R2 (5)':>11s} {'max RMSE (5)':>13s}")
+    for label, (s, c), r, e in rows:
         if r is None:
-            print(f"{label:62s} {s:9.2f} {pr2:10.4f} {prmse:14.3f} {'-':>11s} {'-':>13s}")
+            print(f"{label:62s} {s:9.2f} {c:9.2f} {pr2:10.4f} {prmse:14.3f} {'-':>11s} {'-':>13s}")
         else:
-            print(f"{label:62s} {s:9.2f} {r[j]:10.4f} {e[j]:14.3f} {r.min():11.4f} {e.max():13.3f}")
+            print(f"{label:62s} {s:9.2f} {c:9.2f} {r[j]:10.4f} {e[j]:14.3f} {r.min():11.4f} {e.max():13.3f}")
     if not args.no_peer:
-        print(f"\nspeed-up, ours (5 outputs, one kernel) over the peer (1 output): {peer_fit_s / fit_s:.0f}x;"
-              f" test R2 of {args.output}: ours {r2s[j]:.4f}, peer {pr2:.4f}")
+        print(f"\nspeed-up, ours (5 outputs, one kernel) over the peer (1 output): {peer_fit_s[0] / fit_s[0]:.0f}x wall, "
+              f"{peer_fit_s[1] / fit_s[1]:.0f}x CPU; test R2 of {args.output}: ours {r2s[j]:.4f}, peer {pr2:.4f}")
         print(f"peer bandwidths (input units): {np.round(kr.bw, 4).tolist()}; ours σ (input units): "
               f"{np.round(m.sigma_raw()[0], 4).tolist()}")
     if args.seeds:
@@ -97,7 +98,7 @@ def main():
         worst_r2, worst_rmse = 1.0, 0.0
         for s in [int(x) for x in args.seeds.split(",")]:
             E, Q, fit, test = campaign(s, args.perturb)
-            fs, r, e, _ = ours(E, Q, fit, test)
+            (fs, _), r, e, _ = ours(E, Q, fit, test)
             worst_r2, worst_rmse = min(worst_r2, r.min()), max(worst_rmse, e.max())
             print(f"  {s:4d} {fs:6.2f}  " + " ".join(f"{v:.4f}" for v in r) + "   " + " ".join(f"{v:.2f}" for v in e))
         print(f"  worst over seeds: R2 {worst_r2:.4f}, RMSE {worst_rmse:.2f} kW (targets >= 0.996, <= 2.92)")

@@ -69,7 +69,7 @@ def reference_section(doc: Document, runs: dict) -> None:
         "The reference drive cycle (Figs. S6–S8, S10)",
         "The shipped cycle `hetv_tracked` (2800 s, made by `python -m tmscal.plants.hetv_cycle` from its seed), "
         "through the powertrain and this dataset's plant with fans and pumps at full speed, from a warm vehicle "
-        "(HT 85 °C, LT 50 °C).",
+        "(HT 85 °C, LT 50 °C). Driving states in Fig. S6 by index: " + ", ".join(f"{i} {k}" for i, k in enumerate(STATES)) + ".",
     )
     dur = state_durations(c["state"])
     s.tables.append(Table("Table S6: time per driving state", ["state", *STATES, "total"],
@@ -81,7 +81,7 @@ def reference_section(doc: Document, runs: dict) -> None:
         Panel("speed (km/h)", [Series("v", tt, v)]),
         Panel("grade, terrain resistance, steering (%)", [Series("grade", tt, g), Series("f_terrain × 100", tt, f),
                                                           Series("steer × 100", tt, st)]),
-        Panel("state (" + ", ".join(f"{i} {k}" for i, k in enumerate(STATES)) + ")", [Series("state", tt, cd, "step")]),
+        Panel("driving state (index)", [Series("state", tt, cd, "step")]),
     ]))
     L = runs[REFERENCE_AMBIENTS[0]]["loads"]
     tt, ne, te, nl, nr, tl, tr = _decimate(t, L["n_eng"], L["T_eng"], L["n_mL"], L["n_mR"], L["T_mL"], L["T_mR"])
@@ -114,6 +114,57 @@ def reference_section(doc: Document, runs: dict) -> None:
                                                         "max T_high_in (°C)", "max T_low_out (°C)", "mean fan + pump power (kW)"], rows))
 
 
+def component_maps(plant: dict) -> list[LineFigure]:
+    """Fig. S2(b)–(f) of this plant: radiator heat against coolant and air flow, fan and pump curves
+    with the systems they work against (each curve at 40, 60, 80, 100 % speed)."""
+    from tmscal.plants import components as C
+    from tmscal.plants import coolant
+
+    P = {**hetv.nominal_params(), **plant}
+    rho = coolant.density(80.0)
+    cp = coolant.heat_capacity(80.0)
+    speeds = (0.4, 0.6, 0.8, 1.0)
+    air = np.linspace(2.0, 30.0, 40)
+    rad = []
+    for side, V0, T_in in (("ht", 500.0, 105.0), ("lt", 400.0, 70.0)):
+        for share in (0.5, 1.0):
+            V = share * V0
+            q = [float(C.radiator(rho * V / 60000.0 * cp, m * hetv.C_AIR,
+                                  C.film_UA(V, m, P[f"hA_c_{side}"], P[f"V_c0_{side}"], P["n_cool"], P[f"hA_a_{side}"],
+                                            P["m_a0"], P["n_air"]), T_in, 45.0)[0]) / 1000.0 for m in air]
+            rad.append(Series(f"{side.upper()} at {V:g} l/min, {T_in:g} °C in, air 45 °C", air, np.array(q)))
+    fan = []
+    for s in speeds:  # each curve down to zero pressure rise
+        Vf = np.linspace(0.0, s * np.sqrt(P["dpf0"] / P["af2"]), 40)
+        fan.append(Series(f"fan {int(100 * s)} %", Vf, P["dpf0"] * s**2 - P["af2"] * Vf**2))
+    Vf = np.linspace(0.0, np.sqrt(P["dpf0"] / P["af2"]), 40)
+    fan.append(Series("cores and grilles (per fan)", Vf, 4 * P["R_air"] * Vf**2, "dashed"))
+    pumps = {}
+    for side, R in (("ht", _loop_R(P, "ht")), ("lt", _loop_R(P, "lt"))):
+        a0, a1, a2 = P[f"dp0_{side}"], P[f"a1_{side}"], P[f"a2_{side}"]
+        top = (a1 + np.sqrt(a1**2 + 4 * a2 * a0)) / (2 * a2)  # the full-speed curve's zero-head flow
+        curves = []
+        for s in speeds:
+            Q = np.linspace(0.0, s * top, 40)
+            curves.append(Series(f"{int(100 * s)} %", Q, a0 * s**2 + a1 * s * Q - a2 * Q**2))
+        Q = np.linspace(0.0, top, 40)
+        pumps[side] = curves + [Series("circuit", Q, R * Q**2, "dashed")]
+    return [LineFigure("Fig. S2(b), (c): radiator heat dissipation", "air flow (kg/s)", [Panel("heat (kW)", rad)]),
+            LineFigure("Fig. S2(d): fan curves and the air path", "air flow per fan (m³/s)", [Panel("pressure rise (Pa)", fan)]),
+            LineFigure("Fig. S2(e), (f): pump curves and the circuits", "coolant flow (l/min)",
+                       [Panel("HT pump head (kPa)", pumps["ht"]), Panel("LT pump head (kPa)", pumps["lt"])])]
+
+
+def _loop_R(P: dict, side: str) -> float:
+    from tmscal.plants import components as C
+
+    if side == "ht":
+        R_par, _ = C.parallel(P["R_blk"], P["R_ic1"], P["R_ici"])
+        return float(R_par + P["R_ht_series"])
+    R_par, _ = C.parallel(P["R_mot"], P["R_mot"], P["R_gen"], P["R_ctl"])
+    return float(R_par + P["R_ic2"] + P["R_lt_series"])
+
+
 def _trace(ds: Dataset, case: int) -> LineFigure:
     frame = ds.table.iloc[ds.case_slices()[case]].iloc[::EVERY_S]
     t = frame["t"].to_numpy()
@@ -138,6 +189,10 @@ def document(ds: Dataset) -> Document:
     )
     plant = {k: v["value"] for k, v in ds.provenance["plant_params"].items()}
     reference_section(doc, reference_runs(plant, ds.provenance["vehicle_params"]))
+    doc.section("Component maps", "The radiators' heat dissipation against air flow (at half and full coolant flow), the fan "
+                "curves against the air path's resistance (their crossing is the operating air flow at zero vehicle speed) and "
+                "the pump curves against each circuit's resistance, fitted to its pressure-drop tables."
+                ).figures.extend(component_maps(plant))
     s = doc.section("Runs", "A few runs (every 5th sample).")
     for i in range(min(ds.n_cases, 4)):
         s.figures.append(_trace(ds, i))
