@@ -109,6 +109,28 @@ class ConditionSection(Section):
     model: dict = Field(default_factory=dict, description="overrides of [model] fields for controllers that use it")
 
 
+class PlotSpec(Section):
+    """A figure of the report, drawn for each condition: ``panels`` of plant signals (outputs, inputs or
+    disturbances by name), one series per controller and signal; ``limits`` draws a constant line."""
+
+    title: str
+    panels: list[list[str]] = Field(min_length=1)
+    controllers: list[str] | None = Field(default=None, description="whose runs (default: every controller's)")
+    limits: dict[str, float] = Field(default_factory=dict)
+
+
+def check_plots(plots: list, plant: Model, controllers) -> None:
+    """:class:`ConfigError` for a plot naming a signal the plant lacks or an unknown controller."""
+    names = {*plant.output_names, *plant.input_names, *plant.disturbance_names}
+    for p in plots:
+        bad = [n for panel in p.panels for n in panel if n not in names] + [n for n in p.limits if n not in names]
+        if bad:
+            raise ConfigError(f"plot {p.title!r} names {bad}: not outputs, inputs or disturbances of plant {plant.name!r}")
+        bad = [c for c in p.controllers or [] if c not in controllers]
+        if bad:
+            raise ConfigError(f"plot {p.title!r} names controllers {bad}; the recipe has {list(controllers)}")
+
+
 class CostSection(Section):
     track: dict[str, float] = Field(default_factory=dict)
     energy: dict[str, float] = Field(default_factory=dict)
@@ -127,6 +149,7 @@ class ClosedLoopRecipe(Recipe):
     metrics: dict[str, MetricSpec] = Field(default_factory=dict)
     compare: list[str] = Field(default_factory=list, description="controllers every other is compared with "
                                "(cost_ratio_<c>, <metric>_minus_<c> under comparison.<condition>.<controller>)")
+    plots: list[PlotSpec] = Field(default_factory=list, description="figures of the report beside the standard ones")
 
     @field_validator("controllers")
     @classmethod
@@ -260,10 +283,18 @@ def model_spec_for(recipe: ClosedLoopRecipe, spec: factory.ControllerSpec, condi
     return factory.ModelSpec.model_validate({**recipe.model.model_dump(), **overrides}) if overrides else recipe.model
 
 
-def build_modes(ms: factory.ModelSpec, plant: Model, *, out_root="reports", store=None) -> ModelSetup:
-    """Resolve ``ms`` to one :class:`~tmscal.control.predictive.Mode` per configuration."""
+def build_modes(ms: factory.ModelSpec, plant: Model, *, out_root="reports", store=None, cycle: Cycle | None = None,
+                x0=None) -> ModelSetup:
+    """Resolve ``ms`` to one :class:`~tmscal.control.predictive.Mode` per configuration (``step_test``:
+    one mode identified on ``plant`` from ``x0`` at ``cycle``'s operating point)."""
     from tmscal.models.derived import with_outputs
     from tmscal.models.reference import ModelRef, resolve_model
+
+    if ms.step_test is not None:
+        from tmscal.identify.step_tests import step_test_mode
+
+        mode, provenance, notes = step_test_mode(ms, plant, cycle, x0)
+        return ModelSetup([mode], [provenance], notes)
 
     configs = ms.configuration if isinstance(ms.configuration, list) else [ms.configuration]
     setup = ModelSetup([])
@@ -356,11 +387,11 @@ def run_job(job: LoopJob) -> LoopOutcome:
         raise ConfigError(f"cost names {missing}, not outputs of plant {m.name!r} ({m.output_names})")
     check_metrics(recipe.metrics, m.output_names, m.input_names, cycle.reference_names, recipe.name or "recipe")
     modes, model_info, warnings = None, {}, []
-    if spec.type in factory.MODEL_BASED:
+    if factory.needs_model(spec):
         ms = model_spec_for(recipe, spec, job.condition)
         if ms is None:
             raise ConfigError(f"controller {job.controller!r} ({spec.type}) needs a prediction model: [model] or controllers.{job.controller}.model")
-        setup = build_modes(ms, m, out_root=job.out_root, store=job.store)
+        setup = build_modes(ms, m, out_root=job.out_root, store=job.store, cycle=cycle, x0=x0)
         modes = setup.modes
         model_info = {"spec": ms.model_dump(mode="json"), "provenance": setup.provenance, "notes": setup.notes}
     ctrl = factory.build_controller(job.controller, spec, objective, modes)

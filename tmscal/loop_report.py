@@ -69,6 +69,10 @@ def document(recipe, outcomes: dict, metrics: dict, plant_name: str) -> Document
             o = outcomes[(c, cond)]
             s.figures.append(LineFigure(f"Inputs of {c}, {cond}", "t [s]",
                                         [Panel(n, [Series(n, o.t, o.u[n], "step")]) for n in o.u]))
+    for p in getattr(recipe, "plots", []):
+        s = doc.section(p.title)
+        for cond in conds:
+            s.figures.append(LineFigure(f"{p.title}, {cond}", "t [s]", [_panel(p, panel, outcomes, ctrls, cond) for panel in p.panels]))
     for c in ctrls:
         spec = recipe.controllers[c]
         s = doc.section(f"Controller {c} ({spec['type']})", spec.get("description", ""))
@@ -86,6 +90,9 @@ def document(recipe, outcomes: dict, metrics: dict, plant_name: str) -> Document
                                       note=mode.get("note", "")))
             if oc.model.get("notes"):
                 s.text.append(f"{cond}: " + "; ".join(oc.model["notes"]))
+            for prov in oc.model.get("provenance", []):
+                if prov.get("source") == "step_test":
+                    s.tables.extend(_step_test_tables(prov, cond))
             m = metrics["controllers"][c][cond]
             s.tables.append(Table(f"Steps by status, {cond}", ["status", "count"], [[k, v] for k, v in sorted(m["status_counts"].items())],
                                   note=f"{m['n_failed']} failed (first: {m['failures'][:5]}); fallback acted {m['n_fallback']} times; "
@@ -95,6 +102,40 @@ def document(recipe, outcomes: dict, metrics: dict, plant_name: str) -> Document
         keys = [k for k in metrics["controllers"][ctrls[0]][cond] if not isinstance(metrics["controllers"][ctrls[0]][cond][k], (dict, list))]
         full.tables.append(Table(f"{cond}", ["metric", *ctrls], [[k, *[_fmt(metrics["controllers"][c][cond].get(k)) for c in ctrls]] for k in keys]))
     return doc
+
+
+def _step_test_tables(prov: dict, cond: str) -> list:
+    """The model identified from step tests: its fit per channel, time constants and preview gains."""
+    fit = prov["fit"]
+    taus = ", ".join(f"{v:.0f}" for v in fit["time_constants_s"])
+    point = ", ".join(f"{k} {v:g}" for k, v in {**prov["operating_point"]["u"], **prov["operating_point"]["d"]}.items())
+    out = [Table(f"Prediction model from step tests ({cond}): free-run fit over the tests",
+                 ["state", "RMSE", "RMSE holding the start"],
+                 [[k, _fmt(v), _fmt(fit["rmse_hold"][k])] for k, v in fit["rmse"].items()],
+                 note=f"{fit['method']}, status {fit['status']}; time constants {taus} s; steps in "
+                      f"{', '.join(f'{n} ±{a:g}' for n, a in zip(prov['excited'], prov['amplitudes']))} at {point}")]
+    gains = prov.get("disturbance_preview") or {}
+    if gains:
+        out.append(Table(f"Preview of the measured disturbances ({cond})", ["disturbance", "moves with", "gain"],
+                         [[k, src, _fmt(g)] for k, row in gains.items() for src, g in row.items()]))
+    return out
+
+
+def _panel(plot, names, outcomes, ctrls, cond) -> Panel:
+    """One panel of a recipe's plot: each chosen controller's run of each signal, and the limits."""
+    who = plot.controllers or ctrls
+    series = []
+    for c in who:
+        o = outcomes[(c, cond)]
+        for n in names:
+            v = o.y_true.get(n, o.u.get(n, o.d.get(n)))
+            label = " ".join(x for x in (c if len(who) > 1 else "", n if len(names) > 1 or len(who) == 1 else "") if x)
+            series.append(Series(label, o.t, np.asarray(v, dtype=float), "step" if n in o.u else "line"))
+    t = outcomes[(who[0], cond)].t
+    for n in names:
+        if n in plot.limits:
+            series.append(Series(f"{n} limit {plot.limits[n]:g}", t[[0, -1]], np.full(2, plot.limits[n]), "dashed"))
+    return Panel(", ".join(names), series)
 
 
 def _against(recipe) -> list[str]:

@@ -184,9 +184,11 @@ def run_closed_loop_recipe(recipe, ctx):
     a loop that diverged, a failed step (its fallback acted) or a failed mode solve is a degrading
     warning.
     """
-    from tmscal.loop_recipe import LoopJob, build_plant, run_job
+    from tmscal.loop_recipe import LoopJob, build_plant, check_plots, run_job
     from tmscal.loop_report import document
 
+    plant = build_plant(recipe.plant).model
+    check_plots(recipe.plots, plant, recipe.controllers)
     data = recipe.model_dump(mode="json")
     jobs = [LoopJob(data, recipe.name, c, cond, str(ctx.out_root), None if ctx.store is None else str(ctx.store))
             for c in recipe.controllers for cond in recipe.conditions]
@@ -210,7 +212,6 @@ def run_closed_loop_recipe(recipe, ctx):
                 for n, v in values.items():
                     arrays[f"{c}__{cond}__{group}__{n}"] = np.asarray(v, dtype=float)
         np.savez_compressed(ctx.artifacts / "loops.npz", **arrays)
-    plant = build_plant(recipe.plant).model
     return metrics, document(recipe, outcomes, metrics, plant.name), None
 
 

@@ -87,7 +87,24 @@ class StateEstimator:
         self.measurement_std = dict(measurement_std or {})
         where = f"model {model.name!r}"
         self.u_index = index_map(model.input_names, signals.inputs, "inputs", where)
-        self.d_index = index_map(model.disturbance_names, signals.disturbances, "disturbances", where)
+        # a model disturbance is a measured disturbance of the loop, or a measured plant output that
+        # no actuator sets directly (the heat a component rejects, fed forward)
+        names = model.disturbance_names
+        missing = [n for n in names if n not in signals.disturbances and n not in signals.outputs]
+        if missing:
+            raise ConfigError(f"{where}: disturbances {missing} are neither measured disturbances {signals.disturbances} "
+                              f"nor measured outputs {signals.outputs} of the loop")
+        self.d_from_y = np.array([n not in signals.disturbances for n in names], dtype=bool)
+        self.d_index = np.array([signals.outputs.index(n) if from_y else signals.disturbances.index(n)
+                                 for n, from_y in zip(names, self.d_from_y)], dtype=int)
+        # how such a disturbance moves over a preview with the loop's previewed disturbances (the model's own gains)
+        previews = dict(model.meta.get("disturbance_preview") or {})
+        self.d_preview_ = []
+        for i, n in enumerate(names):
+            gains = previews.get(n) if self.d_from_y[i] else None
+            if gains:
+                idx = index_map(list(gains), signals.disturbances, "preview sources", f"{where}: disturbance {n!r}")
+                self.d_preview_.append((i, idx, np.array(list(gains.values()), dtype=float)))
         self.measured = np.array([i for i, n in enumerate(model.state_names) if n in signals.outputs], dtype=int)
         self.measured_y = np.array([signals.outputs.index(model.state_names[i]) for i in self.measured], dtype=int)
         self.y_model = np.array([i for i, n in enumerate(model.output_names) if n in signals.outputs], dtype=int)
@@ -107,15 +124,29 @@ class StateEstimator:
     def u_of(self, u_plant) -> np.ndarray:
         return np.asarray(u_plant, dtype=float)[self.u_index]
 
-    def d_of(self, d_plant) -> np.ndarray:
-        """Disturbances in the model's order; works on (n_d,) and (H, n_d)."""
-        return np.asarray(d_plant, dtype=float)[..., self.d_index]
+    def d_of(self, d_plant, y=None) -> np.ndarray:
+        """Disturbances in the model's order; works on (n_d,) and (H, n_d). Those the loop measures as
+        plant outputs come from the measurement ``y`` (n_y,): held over a preview, or moved by the model's
+        gains on the previewed plant disturbances (``meta["disturbance_preview"]``) from row 0 on."""
+        d_plant = np.asarray(d_plant, dtype=float)
+        if not self.d_from_y.any():
+            return d_plant[..., self.d_index]
+        if y is None:
+            raise ConfigError(f"model {self.model.name!r}: disturbances measured as outputs need the measurement")
+        out = np.empty(d_plant.shape[:-1] + (len(self.d_index),))
+        own = ~self.d_from_y
+        out[..., own] = d_plant[..., self.d_index[own]]
+        out[..., self.d_from_y] = np.asarray(y, dtype=float)[self.d_index[self.d_from_y]]
+        if d_plant.ndim == 2:
+            for i, idx, g in self.d_preview_:
+                out[:, i] += (d_plant[:, idx] - d_plant[0, idx]) @ g
+        return out
 
     # -- the filter -----------------------------------------------------------------------------
     def reset(self, obs: Observation, u0) -> np.ndarray:
         """The first estimate from the first observation and the input before it."""
         m = self.model
-        u, d = self.u_of(u0), self.d_of(obs.d)
+        u, d = self.u_of(u0), self.d_of(obs.d, obs.y)
         lam = eigenvalues(m, self._guess(obs), u, d)
         self.substeps = choose_substeps(lam, self.dt)
         self.F = _step_jacobians(m, self.dt, self.substeps)
@@ -158,7 +189,7 @@ class StateEstimator:
         elif self.method == "measured":
             self.x_[self.measured] = obs.y[self.measured_y]
         else:
-            u, d = self.u_of(u_prev), self.d_of(obs.d)
+            u, d = self.u_of(u_prev), self.d_of(obs.d, obs.y)
             _, _, h, H = (np.asarray(v, dtype=float) for v in self.F(self.x_, u, d, self.model.p))
             H = H.reshape(self.model.ny, self.model.nx)[self.y_model]
             innovation = obs.y[self.y_plant] - h.reshape(-1)[self.y_model]
@@ -173,7 +204,7 @@ class StateEstimator:
         """Advance the estimate over one sample with the input the plant got and the disturbance now."""
         if self.method == "plant":
             return
-        u, d = self.u_of(u_plant), self.d_of(obs.d)
+        u, d = self.u_of(u_plant), self.d_of(obs.d, obs.y)
         F, A, _, _ = (np.asarray(v, dtype=float) for v in self.F(self.x_, u, d, self.model.p))
         self.x_ = F.reshape(-1)
         if self.method == "ekf":

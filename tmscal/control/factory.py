@@ -11,10 +11,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from tmscal.control.base import Controller
 from tmscal.control.objective import Objective
+from tmscal.identify.step_tests import StepTestSpec
 from tmscal.recipes import Section
 
 
@@ -34,6 +35,9 @@ class ModelSpec(Section):
     each mode's inputs (hard) and states (soft) to its training data's box widened by ``margin``
     (a share of the box's width) and intersected with the plant's input box; ``"full"`` uses the
     plant's input box and no state bounds. ``u_bounds`` narrows inputs further.
+
+    ``step_test`` instead identifies a linear model from step tests on the recipe's own plant at
+    each condition's operating point (:mod:`tmscal.identify.step_tests`), in the plant's input box.
     """
 
     run: str | None = None
@@ -46,6 +50,7 @@ class ModelSpec(Section):
     bounds: Literal["trusted", "full"] = "trusted"
     margin: float = Field(default=0.1, ge=0)
     u_bounds: dict[str, tuple[float, float]] = Field(default_factory=dict)
+    step_test: StepTestSpec | None = None
 
 
 class ControllerSpec(Section):
@@ -86,6 +91,40 @@ class ThermostatSpec(ControllerSpec):
     type: Literal["thermostat"]
     switches: list[SwitchSpec] = Field(default_factory=list)
     fixed: dict[str, float] = Field(default_factory=dict)
+
+
+class LoopSpec(Section):
+    """One loop of ``pi_loops`` (:class:`~tmscal.control.pi_loops.Loop`): gains given, or tuned (``tau_c``)."""
+
+    input: str
+    signal: str
+    setpoint: float
+    kp: float | None = None
+    ti: float | None = Field(default=None, gt=0)
+    tt: float | None = Field(default=None, gt=0)
+    u_ff: float | None = None
+    tau_c: float | None = Field(default=None, gt=0, description="closed-loop time constant for tune = 'simc', s")
+    why: str = ""
+
+
+class PILoopsSpec(ControllerSpec):
+    """PI loops with max selectors (:mod:`tmscal.control.pi_loops`); ``tune = "simc"`` takes the gains
+    from the model (``model``: e.g. the step-test model) by the SIMC rule."""
+
+    type: Literal["pi_loops"]
+    loops: list[LoopSpec]
+    fixed: dict[str, float] = Field(default_factory=dict)
+    bounds: dict[str, tuple[float, float]] = Field(default_factory=dict, description="narrower input bounds (minimum speeds)")
+    tune: Literal["simc"] | None = None
+
+    @model_validator(mode="after")
+    def _gains(self):
+        for lp in self.loops:
+            if self.tune is None and (lp.kp is None or lp.ti is None):
+                raise ValueError(f"loop on {lp.input!r}: give kp and ti, or tune = \"simc\" with tau_c")
+            if self.tune is not None and lp.tau_c is None:
+                raise ValueError(f"loop on {lp.input!r}: tune = {self.tune!r} needs tau_c (s)")
+        return self
 
 
 class EstimatorSpec(Section):
@@ -133,6 +172,7 @@ class MPCSpec(PredictiveSpec):
     errors: list[ErrorSpec] = Field(default_factory=list)
     terminal_s: float = Field(default=0.0, ge=0)
     subsystems: list[SubsystemSpec] = Field(default_factory=list)
+    offset_free_s: float = Field(default=0.0, ge=0, description="offset-free tracking: filter time of the model-error estimate, s")
 
 
 class NMPCSpec(PredictiveSpec):
@@ -147,7 +187,7 @@ class NMPCSpec(PredictiveSpec):
     jit: bool | Literal["auto"] = "auto"
 
 
-SPECS = {"pi": PISpec, "thermostat": ThermostatSpec, "mpc": MPCSpec, "nmpc": NMPCSpec}
+SPECS = {"pi": PISpec, "thermostat": ThermostatSpec, "mpc": MPCSpec, "nmpc": NMPCSpec, "pi_loops": PILoopsSpec}
 """Controller spec classes by ``type``."""
 
 
@@ -185,7 +225,7 @@ def _mpc(name, spec: MPCSpec, objective, modes):
 
     c = MPC(objective, spec.prediction_steps, spec.control_steps, modes,
             errors=[LinearError(**e.model_dump()) for e in spec.errors], move_weight=spec.move_weight,
-            subsystems=[(s.errors, s.inputs) for s in spec.subsystems],
+            subsystems=[(s.errors, s.inputs) for s in spec.subsystems], offset_free_s=spec.offset_free_s,
             rate_limits=spec.rate_limits, limits=spec.limits, slack_weight=spec.slack_weight,
             discretisation=spec.discretisation, relinearise_s=spec.relinearise_s, qp_solver=spec.qp_solver,
             qp_settings=spec.qp_settings, terminal_s=spec.terminal_s, **_common(spec))
@@ -203,11 +243,31 @@ def _nmpc(name, spec: NMPCSpec, objective, modes):
     return c
 
 
-BUILDERS = {"pi": _pi, "thermostat": _thermostat, "mpc": _mpc, "nmpc": _nmpc}
+def _pi_loops(name, spec: PILoopsSpec, objective, modes):
+    from tmscal.control.pi_loops import Loop, PILoops, tuned
+    from tmscal.errors import ConfigError
+
+    loops = [Loop(lp.input, lp.signal, lp.setpoint, lp.kp or 1.0, lp.ti or 1.0, lp.tt, lp.u_ff, lp.why) for lp in spec.loops]
+    facts = []
+    if spec.tune is not None:
+        m = modes[0].model
+        if not all(k in m.meta for k in ("x_ref", "u_ref", "d_ref")):
+            raise ConfigError(f"controllers.{name}: tune = {spec.tune!r} needs a model with its operating point "
+                              "(model.step_test)")
+        loops, facts = tuned(loops, [lp.tau_c for lp in spec.loops], m, m.meta["x_ref"], m.meta["u_ref"], m.meta["d_ref"])
+    return PILoops(loops, spec.fixed, name=name, tuning=facts, bounds=spec.bounds)
+
+
+BUILDERS = {"pi": _pi, "thermostat": _thermostat, "mpc": _mpc, "nmpc": _nmpc, "pi_loops": _pi_loops}
 """Controller builders by ``type``: ``fn(name, spec, objective, modes) -> Controller``."""
 
 MODEL_BASED = ("mpc", "nmpc")
 """Types that predict with a model (and so need ``[model]``)."""
+
+
+def needs_model(spec: ControllerSpec) -> bool:
+    """Whether the controller needs a model: a predictive type, or one tuned on a model."""
+    return spec.type in MODEL_BASED or getattr(spec, "tune", None) is not None
 
 
 def build_controller(name: str, spec: ControllerSpec, objective: Objective, modes=None) -> Controller:

@@ -99,6 +99,8 @@ class Prediction:
     rows : ndarray of int, shape (n_s,)
         The model outputs selected (row ``i·n_s + s`` is output ``rows[s]`` at step ``i+1``).
     lin : DiscreteLinearModel
+    Mb : ndarray, shape (N_p·n_s, n_x)
+        Effect of a constant per-sample state disturbance ``b`` (``x_{i+1} = … + b``).
     """
 
     Mx: np.ndarray
@@ -109,6 +111,7 @@ class Prediction:
     G: np.ndarray
     rows: np.ndarray
     lin: DiscreteLinearModel
+    Mb: np.ndarray | None = None
 
     def free(self, x0, u_prev, d) -> np.ndarray:
         """``Y_free`` (N_p·n_s,) for the state ``x0``, previous input and disturbances ``d`` (N_p+1, n_d)."""
@@ -153,7 +156,8 @@ def condensed(lin: DiscreteLinearModel, Np: int, Nc: int, rows) -> Prediction:
     for j in range(Np):
         for l in range(min(j, Nc - 1) + 1):
             T[j * nu:(j + 1) * nu, l * nu:(l + 1) * nu] = np.eye(nu)
-    return Prediction(Mx, Mu, Md, Mc, T, Mu @ T, rows, lin)
+    Mb = np.einsum("sx,ixy->isy", C, np.cumsum(P[:Np], axis=0)).reshape(Np * ns, nx)  # Σ_{j<i} C A^j
+    return Prediction(Mx, Mu, Md, Mc, T, Mu @ T, rows, lin, Mb)
 
 
 # --- QP solvers --------------------------------------------------------------------------------
@@ -300,12 +304,16 @@ class MPC(PredictiveController):
         ``{input: (lo, hi)}`` the normalisation to [0, 1] uses; default the loop's (the plant's) input bounds.
     terminal_s : float
         The errors at the last prediction step weigh as if held ``terminal_s`` more seconds (0: the seed's cost).
+    offset_free_s : float
+        Offset-free tracking: the model's one-step error on the measured states, low-pass filtered
+        over ``offset_free_s`` seconds, is predicted to persist as a constant state disturbance over
+        the horizon (the usual disturbance model of offset-free MPC); 0: off (the seed's MPC).
     """
 
     name = "mpc"
 
     def __init__(self, objective: Objective, prediction_steps: int, control_steps: int, modes: list[Mode] | None = None, *,
-                 errors: list[LinearError] | None = None, subsystems: list | None = None,
+                 errors: list[LinearError] | None = None, subsystems: list | None = None, offset_free_s: float = 0.0,
                  move_weight=1.0, rate_limits: dict | None = None,
                  limits: dict | None = None, slack_weight=(100.0, 1000.0), discretisation: str = "zoh",
                  relinearise_s: float = 0.0, qp_solver: str = "daqp", qp_settings: dict | None = None,
@@ -317,6 +325,7 @@ class MPC(PredictiveController):
         self.control_steps = int(control_steps)
         self.errors = list(errors or [])
         self.subsystems = [(list(e), list(u)) for e, u in (subsystems or [])]
+        self.offset_free_s = float(offset_free_s)
         self.move_weight = move_weight
         self.rate_limits = dict(rate_limits or {})
         self.limits = dict(limits or {})
@@ -449,6 +458,19 @@ class MPC(PredictiveController):
         mqp.A = np.vstack(rows_A)
         mqp.H = H
 
+    def _bias(self, index, x0, u_prev, d0) -> np.ndarray:
+        """The filtered one-step model error on the measured states (``offset_free_s``), shape (n_x,)."""
+        mqp, lin = self.mqp_[index], self.mqp_[index].pred.lin
+        measured = self.estimators_[index].measured
+        b = mqp.info.setdefault("bias", np.zeros(lin.A.shape[0]))
+        prev = mqp.info.get("previous")
+        if prev is not None:
+            err = np.asarray(x0, float) - lin.step(prev[0], u_prev, prev[1]) - b
+            a = min(1.0, self.dt_ / self.offset_free_s)
+            b[measured] += a * err[measured]
+        mqp.info["previous"] = (np.asarray(x0, float).copy(), np.asarray(d0, float).copy())
+        return b
+
     def solve(self, index, x0, d, r, u_prev, k):
         mode, mqp = self.modes_[index], self.mqp_[index]
         info, Np, Nc, nu = mqp.info, self.prediction_steps, self.control_steps, mode.model.nu
@@ -458,6 +480,8 @@ class MPC(PredictiveController):
         pred = mqp.pred
         ns = len(info["used"])
         Yf = pred.free(x0, u_prev, d[np.minimum(np.arange(Np + 1), len(d) - 1)])
+        if self.offset_free_s > 0:
+            Yf = Yf + pred.Mb @ self._bias(index, x0, u_prev, d[0])
         if not (np.all(np.isfinite(Yf)) and np.all(np.isfinite(mqp.H))) or np.max(np.abs(Yf), initial=0.0) > 1e9:
             return np.zeros((0, nu)), math.inf, SolveResult(False, "prediction_diverges", 0, 0.0,
                                                              "the linearised model's prediction over the horizon blows up")
@@ -519,6 +543,7 @@ class MPC(PredictiveController):
             "terminal_s": self.terminal_s,
             "errors": [vars(e) for e in self.errors],
             "subsystems": [{"errors": e, "inputs": u} for e, u in self.subsystems],
+            "offset_free_s": self.offset_free_s,
             "qp_ms_median": float(np.median(qp)) if qp.size else None,
             "qp_ms_p99": float(np.percentile(qp, 99)) if qp.size else None,
         }

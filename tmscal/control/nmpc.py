@@ -158,7 +158,7 @@ class NMPC(PredictiveController):
         super().start(obs)
         for i, mode in enumerate(self.modes_):
             t0 = time.perf_counter()
-            self.solvers_[i] = self._build(mode, self.estimators_[i].x_, self.estimators_[i].d_of(obs.d))
+            self.solvers_[i] = self._build(mode, self.estimators_[i].x_, self.estimators_[i].d_of(obs.d, obs.y))
             self.build_s_[mode.name] = time.perf_counter() - t0
 
     def _substeps(self, mode: Mode, x0, d0) -> int:

@@ -193,7 +193,7 @@ class PredictiveController(Controller):
         outcomes = []
         for i, est in enumerate(self.estimators_):
             x0 = est.update(obs, self.u_last_)
-            d = est.d_of(obs.d_preview)
+            d = est.d_of(obs.d_preview, obs.y)
             plan, value, res = self.solve(i, x0, d, obs.r_preview, est.u_of(self.u_last_), obs.k)
             self.mode_counts_[i][res.status] += 1
             outcomes.append((plan, value, res))

@@ -14,6 +14,11 @@ chosen plant outputs (measured temperatures), as inputs the plant's inputs, and 
 plant disturbances or plant **outputs** the loop measures but no actuator sets directly (the heat
 a component rejects: a measured disturbance the MPC feeds forward).
 
+A disturbance measured as an output is known now but not ahead; ``previews`` names, for each,
+the plant disturbances (engine torque and speed: the drive cycle's loads) its change is predicted
+from over a controller's preview: static gains by least squares over the tests, stored with the
+model (``meta["disturbance_preview"]``, read by :class:`tmscal.control.estimate.StateEstimator`).
+
 In a ``closed_loop`` recipe (``[model.step_test]``, :class:`StepTestSpec`) the tests run on the
 recipe's plant at each condition's operating point (default: the condition's cycle's mean
 disturbances), so a perturbed plant gets its own model.
@@ -47,6 +52,8 @@ class StepTestSpec(Section):
                                  "(default: the condition's cycle mean)")
     steps: dict[str, float] = Field(default_factory=dict, description="amplitude per excited signal; every model input "
                                     "is stepped (default 25 % of its range), a plant disturbance only when named here")
+    previews: dict[str, list[str]] = Field(default_factory=dict, description="per disturbance measured as an output, "
+                                           "the stepped plant disturbances its change over a preview is predicted from")
     hold_s: float = Field(default=600.0, gt=0, description="each level of a doublet")
     settle_s: float = Field(default=3000.0, ge=0, description="simulated at the point before the tests")
     refine: bool = Field(default=False, description="refit on the free-run error (output error)")
@@ -63,6 +70,8 @@ class StepTests:
     cases : list of Case
         One per excited signal: ``x`` the model's states (plant outputs), ``u`` its inputs, ``d``
         its disturbances, over ``3·hold_s``.
+    loads : list of ndarray, shape (n, n_d_plant)
+        The plant's disturbances in each test.
     excited : list of str
     amplitudes : list of float
         As applied (after shrinking to the bounds).
@@ -73,6 +82,7 @@ class StepTests:
     """
 
     cases: list
+    loads: list
     excited: list
     amplitudes: list
     x_point: np.ndarray
@@ -146,7 +156,7 @@ def run_step_tests(plant: Model, spec: StepTestSpec, x0, u0, d0, dt: float) -> S
                           f"nor plant disturbances {plant.disturbance_names}")
     n_hold = max(2, int(round(spec.hold_s / dt)))
     t = np.arange(3 * n_hold) * dt
-    cases, amps = [], []
+    cases, loads, amps = [], [], []
     u_lo, u_hi = plant.bounds("inputs")
     d_lo, d_hi = plant.bounds("disturbances")
     for name in excited:
@@ -172,8 +182,30 @@ def run_step_tests(plant: Model, spec: StepTestSpec, x0, u0, d0, dt: float) -> S
         us = U[:, [plant.input_names.index(s.name) for s in inputs]]
         ds = np.column_stack([Dd[s.name] if s.name in Dd else Y[s.name] for s in dists]) if dists else np.zeros((len(t), 0))
         cases.append(Case(t, xs, us, ds, f"step {name}", y=xs))
+        loads.append(D)
         amps.append(a)
-    return StepTests(cases, excited, amps, x, u0, d0)
+    return StepTests(cases, loads, excited, amps, x, u0, d0)
+
+
+def preview_gains(plant: Model, spec: StepTestSpec, tests: StepTests) -> dict:
+    """``{disturbance: {plant disturbance: gain}}``: each measured-output disturbance's change against the
+    named plant disturbances' changes, least squares over every test (see the module docstring)."""
+    out = {}
+    for name, sources in spec.previews.items():
+        if name not in spec.disturbances or name in plant.disturbance_names:
+            raise ConfigError(f"model.step_test.previews: {name!r} is not one of the model's disturbances measured as "
+                              f"plant outputs ({[n for n in spec.disturbances if n not in plant.disturbance_names]})")
+        bad = [s for s in sources if s not in tests.excited or s not in plant.disturbance_names]
+        if bad:
+            raise ConfigError(f"model.step_test.previews.{name}: {bad} are not stepped plant disturbances "
+                              f"(add them to steps); stepped: {[s for s in tests.excited if s in plant.disturbance_names]}")
+        j = spec.disturbances.index(name)
+        cols = [plant.disturbance_names.index(s) for s in sources]
+        Y = np.concatenate([c.d[:, j] - c.d[0, j] for c in tests.cases])
+        X = np.vstack([L[:, cols] - L[0, cols] for L in tests.loads])
+        gains, *_ = np.linalg.lstsq(X, Y, rcond=None)
+        out[name] = dict(zip(sources, map(float, gains)))
+    return out
 
 
 def identify_from_steps(plant: Model, spec: StepTestSpec, x0, d_cycle, dt: float, name: str = "step_test",
@@ -184,7 +216,53 @@ def identify_from_steps(plant: Model, spec: StepTestSpec, x0, d_cycle, dt: float
     states, inputs, dists = _signals(plant, spec)
     meta = {"identified_from": f"step tests on plant {plant.name!r}", "excited": tests.excited,
             "amplitudes": tests.amplitudes, "hold_s": spec.hold_s}
+    if spec.previews:
+        meta["disturbance_preview"] = preview_gains(plant, spec, tests)
     fit = fit_linear(tests.cases, states, inputs, dists, name=name, refine=spec.refine,
                      segment_samples=max(2, int(round(spec.segment_s / dt))), n_segments=spec.n_segments, seed=seed,
                      meta=meta)
     return fit, tests
+
+
+def step_test_mode(ms, plant: Model, cycle, x0):
+    """A closed loop's prediction model from ``[model.step_test]`` (``ms``: a ModelSpec): the linear model
+    identified on ``plant`` from ``x0`` at ``cycle``'s operating point, with ``ms.derived`` outputs, as one
+    :class:`~tmscal.control.predictive.Mode` in the plant's input box narrowed by ``ms.u_bounds``.
+
+    Returns
+    -------
+    mode : Mode
+    provenance : dict
+        JSON-able: the fit (:meth:`LinearFit.to_dict`) and the tests.
+    notes : list of str
+    """
+    from tmscal.control.predictive import Mode
+    from tmscal.models.derived import with_outputs
+
+    spec = ms.step_test
+    fit, tests = identify_from_steps(plant, spec, x0, None if cycle is None else cycle.d, 1.0 if cycle is None else cycle.dt,
+                                     name=f"{plant.name}_step_test")
+    m = with_outputs(fit.model, {k: (v.expr, v.unit) for k, v in ms.derived.items()})
+    lo, hi = plant.bounds("inputs")
+    idx = [plant.input_names.index(n) for n in m.input_names]
+    u_lo, u_hi = lo[idx].copy(), hi[idx].copy()
+    for n, (a, b) in ms.u_bounds.items():
+        if n not in m.input_names:
+            raise ConfigError(f"model.u_bounds names {n!r}, not an input of the step-test model ({m.input_names})")
+        i = m.input_names.index(n)
+        u_lo[i], u_hi[i] = max(u_lo[i], a), min(u_hi[i], b)
+    worst = max(fit.rmse, key=lambda k: fit.rmse[k] / max(fit.rmse_hold[k], 1e-12))
+    note = (f"linear model from {len(tests.cases)} step tests on the plant ({', '.join(tests.excited)}); free-run RMSE "
+            + ", ".join(f"{k} {fit.rmse[k]:.2f} (hold {fit.rmse_hold[k]:.2f})" for k in fit.rmse))
+    notes = [note] + list(fit.notes)
+    if fit.status != "ok":
+        notes.append(f"the identified model is {fit.status}: {fit.message}")
+    if fit.rmse[worst] >= fit.rmse_hold[worst]:
+        notes.append(f"the identified model predicts {worst} no better than holding its value")
+    mode = Mode("step_test", m, u_lo, u_hi, np.full(m.nx, -np.inf), np.full(m.nx, np.inf),
+                "the plant's input box" + (f" narrowed by u_bounds {dict(ms.u_bounds)}" if ms.u_bounds else ""))
+    provenance = {"source": "step_test", "fit": fit.to_dict(), "excited": tests.excited, "amplitudes": tests.amplitudes,
+                  "disturbance_preview": fit.model.meta.get("disturbance_preview", {}),
+                  "operating_point": {"u": dict(zip(plant.input_names, tests.u_point.tolist())),
+                                      "d": dict(zip(plant.disturbance_names, tests.d_point.tolist()))}}
+    return mode, provenance, notes
