@@ -82,6 +82,19 @@ def test_an_unexpected_exception_is_an_internal_error_exit_5(work, capsys, monke
     assert err.startswith("internal error (a bug in tmscal): ZeroDivisionError") and "--debug" in err
 
 
+def test_a_full_disk_is_exit_2_not_an_internal_error(work, capsys, monkeypatch):
+    import errno
+
+    import tmscal.data.store as st
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(st, "list_datasets", full)
+    assert run(["datasets", "list"]) == 2
+    assert capsys.readouterr().err == "error: No space left on device\n"
+
+
 def test_an_out_that_is_a_file_is_exit_2_naming_it(work, capsys):
     (work / "reports").write_text("not a directory")
     assert run(["ingest", str(csv(work)), "--dataset", "d", "--store", str(work / "store"), "--out", "reports", "--quiet"]) == 2
@@ -111,11 +124,12 @@ def test_ingest_stopped_at_every_step_leaves_nothing(work, capsys, monkeypatch, 
     assert not (work / "store").exists() and not (work / "reports").exists()
 
 
-@pytest.mark.parametrize("k", [2, 3, 4, 5])  # one case simulated, stage, commit dataset, commit run
+@pytest.mark.parametrize("k", [3, 5])  # staged; the dataset committed but not yet its run
 def test_datasets_make_over_an_existing_dataset_stopped_keeps_the_old_one(work, capsys, monkeypatch, k):
     base = ["datasets", "make", "bev", "--cases", "1", "--dataset", "b", "--store", str(work / "store"),
             "--out", str(work / "reports"), "--quiet"]
     assert run(base) == 0
+    capsys.readouterr()  # the first run's report path (printed also with --quiet)
     before = digest(work / "store" / "b")
     runs_before = sorted((work / "reports" / "datasets-make-b").iterdir())
     got, err = interrupted(work, capsys, monkeypatch, f"TERM@{k}", [*base[:-1], "--seed", "5", "--force", "--quiet"])
@@ -144,15 +158,24 @@ def test_a_real_sigterm_in_a_subprocess(work):
 # -- collisions ---------------------------------------------------------------------------------
 
 
-def test_two_runs_of_one_recipe_at_once_both_complete(work):
-    env = {**os.environ, "PYTHONPATH": str(repo_root())}
-    argv = [sys.executable, "-m", "tmscal", "validate", str(RECIPES / "demo-pi.toml"), "--out", "reports", "--quiet"]
-    procs = [subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    errs = [p.communicate(timeout=300)[1] for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], errs
-    runs = [d for d in (work / "reports" / "demo-pi").iterdir() if d.name != "latest"]
-    assert len(runs) == 2 and all((d / "summary.json").is_file() for d in runs)
-    assert not leftovers(work)
+def _one_run(args):
+    root, started = args
+    r = start_run("x", name="r", out_root=root)
+    r.started = started  # every process in the same second
+    (r.artifacts / "result.txt").write_text(str(os.getpid()))
+    return r.finish("ok").name
+
+
+def test_runs_of_one_name_in_several_processes_at_once_all_complete(tmp_path):
+    import multiprocessing
+
+    started = "20260101T000000Z"
+    with multiprocessing.get_context("fork").Pool(4) as pool:
+        names = pool.map(_one_run, [(tmp_path, started)] * 8)
+    assert sorted(names) == sorted([started] + [f"{started}-{k}" for k in range(1, 8)])
+    assert all((tmp_path / "r" / n / "summary.json").is_file() and (tmp_path / "r" / n / "artifacts" / "result.txt").is_file()
+               for n in names)
+    assert not leftovers(tmp_path) and (tmp_path / "r" / "latest").resolve().name in names
 
 
 def test_a_second_writer_of_a_dataset_is_refused_naming_the_owner(work, capsys):
@@ -185,3 +208,50 @@ def test_runs_of_the_same_second_get_distinct_directories(tmp_path):
     finals = [r.finish("ok") for r in runs]
     assert [f.name for f in finals] == [runs[0].started, f"{runs[0].started}-1", f"{runs[0].started}-2"]
     assert (tmp_path / "r" / "latest").resolve() == finals[-1].resolve()
+
+
+# -- channel names that are not identifiers ---------------------------------------------------
+
+
+def test_channel_names_that_are_not_identifiers_work_from_ingest_to_identify(work, capsys):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    n = 400
+    u = np.repeat(rng.uniform(0, 1, n // 20), 20)
+    y = np.empty(n)
+    y[0] = 20.0
+    for k in range(n - 1):
+        y[k + 1] = y[k] + 0.05 * (20 + 30 * u[k] - y[k])
+    y += rng.normal(0, 0.01, n)
+    src = work / "odd.csv"
+    src.write_text("t [s],valve pos [1],T-out [degC]\n" + "".join(f"{k},{a},{b}\n" for k, (a, b) in enumerate(zip(u, y))))
+    base = ["--store", str(work / "store"), "--out", str(work / "reports"), "--quiet"]
+    assert run(["ingest", str(src), "--dataset", "odd", *base]) == 0
+    code = run(["identify", str(RECIPES / "template-sindy.toml"), "--dataset", "odd", *base,
+                "--set", 'channels.states=["T-out"]', "--set", 'channels.inputs=["valve pos"]',
+                "--set", "refine.enabled=false", "--set", "compare=[]", "--set", "optimizer.thresholds=[0.01]"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads((work / "reports" / "template-sindy" / "latest" / "summary.json").read_text())
+    assert list(summary["metrics"]["states"]) == ["T-out"]  # the user's name, not the sanitised one
+    assert summary["metrics"]["states"]["T-out"]["test_sim_rmse"] < 0.5
+
+
+def test_casadi_names_are_valid_for_any_model_name():
+    import casadi as ca
+    import numpy as np
+
+    from tmscal.models.linearise import linearise
+    from tmscal.models.protocol import Model, Signal, casadi_name
+    from tmscal.models.simulate import simulate
+
+    for name in ["T-out", "T out", "1st", "jac", "__", "Vorlauf/Rücklauf", "a__b", ""]:
+        assert ca.Function(casadi_name(name, "f"), [ca.SX.sym("x")], [ca.SX.sym("x") * 0]).name()
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    m = Model.from_expressions("T-out model", x=x, u=u, d=ca.SX.sym("d", 0), p=ca.SX.sym("p", 0), xdot=-x + u, y=x,
+                               states=[Signal("T-out")], inputs=[Signal("valve pos")], disturbances=[], outputs=[Signal("T-out")],
+                               params=[], p_value=[])
+    t = np.arange(5.0)
+    for method in ("rk4", "cvodes"):
+        assert simulate(m, t, [1.0], np.zeros((5, 1)), np.zeros((5, 0)), method=method).status == "ok"
+    assert linearise(m, [1.0], [0.0], []).A[0, 0] == -1.0

@@ -31,13 +31,16 @@ from tmscal.tomlfiles import explain, read_toml
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation", "tmscal.identify.sindy", "tmscal.calibrate.runner")
+KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sindy", "tmscal.ocp_assessment",
+                "tmscal.calibrate.runner", "tmscal.identify.grnn.runner", "tmscal.identify.greybox")
 
 
 class Section(BaseModel):
-    """Base of every recipe section: unknown keys are errors."""
+    """Base of every recipe section: unknown keys are errors, and numbers are finite (a section
+    whose numbers may be infinite, such as bounds, says ``allow_inf_nan=True``; NaN is refused
+    everywhere, by the loader)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ChannelRoles(Section):
@@ -54,15 +57,35 @@ class Recipe(Section):
 
     kind: str
     dataset: str | None = None
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
     description: str = ""
-    quickstart: Literal["default", "full", "skip"] = "default"
     channels: ChannelRoles = Field(default_factory=ChannelRoles)
     acceptance: dict[str, str] = Field(default_factory=dict)
+    quickstart: Literal["default", "full", "skip"] = Field(
+        default="default", description="tmscal quickstart runs it always, only with --full, or never")
 
     # set by load_recipe, not by the file
     name: str = Field(default="", exclude=True)
     path: str = Field(default="", exclude=True)
+
+
+class CompareSpec(Section):
+    """A ``[[compare]]`` variant: a name and dotted-key overrides (as ``--set``), run on the same data and split."""
+
+    name: str
+    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
+
+
+def variant_recipe(recipe: "Recipe", variant: CompareSpec) -> "Recipe":
+    """``recipe`` with ``variant``'s overrides, without comparisons or acceptance of its own; named
+    ``<recipe>:<variant>``. :class:`ConfigError` naming the variant and the key at fault."""
+    data = recipe.model_dump(mode="json", exclude={"compare", "acceptance"})
+    label = f"{recipe.path or recipe.name}: [[compare]] {variant.name!r}"
+    for key, value in variant.set.items():
+        set_dotted(data, key, value, f"{label}: {key!r}")
+    out = validate(type(recipe), data, label)
+    out.name, out.path = f"{recipe.name}:{variant.name}", recipe.path
+    return out
 
 
 def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
@@ -170,6 +193,7 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
     data = apply_overrides(data, list(overrides))
     if dataset is not None:
         data["dataset"] = dataset
+    _check_finite(data, str(path))
     kind = data.get("kind")
     if kind is None:
         raise ConfigError(f"{path}: missing key 'kind' (one of {', '.join(kinds_of(command)) or 'none yet'})")
@@ -184,6 +208,16 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
         parse_threshold(rule, key, path)
     _check_variants(cls, recipe, str(path))
     return recipe
+
+
+def _check_finite(value, where: str, key: str = "") -> None:
+    """No NaN anywhere in a recipe (TOML writes it ``nan``): no setting or threshold means
+    "not a number". Infinity is refused by the sections' own validation where it means nothing."""
+    if isinstance(value, float) and math.isnan(value):
+        raise ConfigError(f"{where}: key {key!r} is nan; a recipe takes numbers only (inf only where a bound may be open)")
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in items:
+        _check_finite(v, where, f"{key}[{k}]" if isinstance(k, int) else f"{key}.{k}" if key else str(k))
 
 
 def validate(cls: type[Recipe], data: dict, where: str) -> Recipe:

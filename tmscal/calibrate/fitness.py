@@ -37,7 +37,7 @@ from tmscal.calibrate.trim import SplitChannel, Trim, state_guess
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached
 from tmscal.models.linearise import linearise
-from tmscal.models.protocol import Model
+from tmscal.models.protocol import Model, casadi_name
 from tmscal.models.simulate import choose_substeps, step_function
 from tmscal.progress import Progress
 
@@ -301,7 +301,7 @@ def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: 
         acc = one.mapaccum("acc", n_steps + 1, [0], [0])
         _, Y = acc(X, ca.repmat(U, 1, n_steps + 1), ca.repmat(D, 1, n_steps + 1), ca.repmat(P, 1, n_steps + 1))
         opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}} if jit else {}
-        return ca.Function(f"{model.name}_responses", [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T], opts)
+        return ca.Function(casadi_name(model.name, "responses"), [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T], opts)
 
     return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), int(i_y), bool(jit)), model, build)
 

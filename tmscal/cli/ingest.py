@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from tmscal.cli import options as O
-from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe
+from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe, say_report
 from tmscal.cli.main import app
 from tmscal.data import store
 from tmscal.data.ingest import DEFAULT_MAX_GAP, command_line_of, ingest as ingest_sources
@@ -33,11 +33,13 @@ def ingest(
 ) -> None:
     """Read, map, convert, validate, split and align log files into a dataset."""
     t0 = time.perf_counter()
-    args = [*map(str, sources), "--dataset", dataset]
+    # absolute paths: the recorded command reproduces the dataset from any directory (the files' sha256 are
+    # recorded beside it)
+    args = [*(str(Path(s).resolve()) for s in sources), "--dataset", dataset]
     for flag, value in (("--channels", channels), ("--case-column", case_column), ("--resample", resample),
                         ("--sep", sep), ("--decimal", decimal), ("--store", store_dir)):
         if value is not None:
-            args += [flag, str(value)]
+            args += [flag, str(Path(value).resolve()) if flag in ("--channels", "--store") else str(value)]
     if max_gap != DEFAULT_MAX_GAP:
         args += ["--max-gap", str(max_gap)]
     if force:
@@ -67,9 +69,13 @@ def ingest(
         }
         run.extra = {"command_line": command_line, "store_path": str(writer.target)}
         run.document = ingest_report(ds)
-        finish_with_dataset(run, writer, "ok", quiet=quiet)
+        final = finish_with_dataset(run, writer, "ok", quiet=quiet)
     if not quiet:
         console.print(
             f"dataset {safe(dataset)}: {ds.n_cases} case(s), {len(ds.table)} samples, {len(ds.channels)} channels "
             f"-> {safe(writer.target)}"
         )
+        reason = (ds.provenance["resampling"] or {}).get("reason")
+        if reason:
+            console.print(f"note: {safe(reason)}")
+    say_report(final, quiet)

@@ -53,21 +53,30 @@ def _root(
 
 def _register() -> None:
     # Each command module adds itself to `app` / `datasets_app` on import.
-    from tmscal.cli import calibrate, datasets, datasets_make, identify, ingest, quickstart, report, validate  # noqa: F401
+    from tmscal.cli import assess_ocp, calibrate, datasets, datasets_make, engines, identify, ingest, quickstart, report, validate  # noqa: F401
 
 
 def run(argv: list[str] | None = None) -> int:
     """Run the CLI on ``argv`` and return the exit code (never raises)."""
     _register()
     argv = list(sys.argv[1:] if argv is None else argv)
-    _state["debug"] = "--debug" in argv
-    interrupt.reset_steps()
+    outer = _state.get("depth", 0) == 0  # quickstart runs commands through run() too
+    if outer:
+        _state["debug"] = "--debug" in argv
+        interrupt.reset_steps()
+    _state["depth"] = _state.get("depth", 0) + 1
     try:
+        if not outer:
+            return _run(argv)
         with interrupt.handling_signals():
             return _run(argv)
     except interrupt.Interrupted as exc:  # a signal during the clean-up of another failure
+        if not outer:
+            raise
         _error("interrupted")
         return exc.exit_code
+    finally:
+        _state["depth"] -= 1
 
 
 def _error(message: str) -> None:
@@ -84,6 +93,8 @@ def _run(argv: list[str]) -> int:
         _error(f"error: {exc}")
         return exc.exit_code
     except interrupt.Interrupted as exc:
+        if _state["depth"] > 1:  # a command inside another (quickstart): the signal stops the outer one too
+            raise
         _error("interrupted")
         return exc.exit_code
     except (click.exceptions.Exit, typer.Exit) as exc:
@@ -98,16 +109,23 @@ def _run(argv: list[str]) -> int:
         exc.show()
         return EXIT_USAGE
     except OSError as exc:
-        if exc.filename is None or exc.errno in (None, errno.EBADF, errno.EINVAL, errno.EFAULT):
+        machine = exc.errno in _MACHINE_ERRNOS or (exc.filename is not None and exc.errno not in _BUG_ERRNOS)
+        if not machine:
             return _internal(exc)
         # the machine, not the input or tmscal: a full disk, a read-only or unreadable place
         if _state["debug"]:
             traceback.print_exc()
-        where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
-        _error(f"error: {where}: {exc.strerror or exc}")
+        where = "" if exc.filename is None else f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "") + ": "
+        _error(f"error: {where}{exc.strerror or exc}")
         return EXIT_USAGE
     except Exception as exc:  # an unexpected failure is a bug; say so plainly
         return _internal(exc)
+
+
+_MACHINE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EMFILE, errno.ENFILE}
+"""OSErrors that are the machine's state (a full disk, no permission), whatever file they name."""
+_BUG_ERRNOS = {None, errno.EBADF, errno.EINVAL, errno.EFAULT}
+"""OSErrors that mean tmscal misused a file."""
 
 
 def _internal(exc: Exception) -> int:

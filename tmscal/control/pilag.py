@@ -19,8 +19,7 @@ import numpy as np
 
 from tmscal.calibrate.feedback import PILag
 from tmscal.calibrate.trim import DirectChannel, Trim
-from tmscal.control.base import ControlStep, Controller
-from tmscal.errors import ConfigError
+from tmscal.control.base import ControlStep, Controller, index_map
 from tmscal.results import SolveResult
 
 
@@ -33,7 +32,8 @@ class LoopDesign:
     output, valve, heater : str
         The controlled output and the loop's two inputs (model names).
     reference : int
-        Index of the loop's setpoint in the cycle's references.
+        Position of the loop in its calibration (its setpoint is found by the output's name among
+        the loop's references).
     valve_pilag : PILag
     heater_pilag : PILag or None
         None keeps the heater out of feedback.
@@ -104,16 +104,22 @@ class FeedforwardPILag(Controller):
         self.x_guess = x_guess
         self.name = name
 
-    def reset(self, model, dt, u0):
-        super().reset(model, dt, u0)
-        names = model.input_names
-        try:
-            self.i_valve_ = [names.index(lp.valve) for lp in self.loops]
-            self.i_heater_ = [names.index(lp.heater) for lp in self.loops]
-            self.i_y_ = [model.output_names.index(lp.output) for lp in self.loops]
-            self.i_flow_ = [model.output_names.index(lp.flow_output) if lp.flow_output else None for lp in self.loops]
-        except ValueError as exc:
-            raise ConfigError(f"controller {self.name!r} on model {model.name!r}: {exc}") from None
+    def reset(self, model, dt, u0, signals):
+        super().reset(model, dt, u0, signals)
+        where = f"controller {self.name!r} on model {model.name!r}"
+        outs = [lp.output for lp in self.loops]
+        # plant and model meet through names: measurements, inputs, disturbances, references
+        self.y_idx_ = index_map(outs, signals.outputs, "outputs", where)
+        self.r_idx_ = index_map(outs, signals.references, "references", where)
+        self.flow_idx_ = [index_map([lp.flow_output], signals.outputs, "outputs", where)[0] if lp.flow_output else None
+                          for lp in self.loops]
+        self.d_map_ = index_map(model.disturbance_names, signals.disturbances, "disturbances", where)
+        self.valve_u_ = index_map([lp.valve for lp in self.loops], signals.inputs, "inputs", where)
+        self.heater_u_ = index_map([lp.heater for lp in self.loops], signals.inputs, "inputs", where)
+        self.u_to_model_ = index_map(model.input_names, signals.inputs, "inputs", where)
+        self.i_valve_ = index_map([lp.valve for lp in self.loops], model.input_names, "inputs", where)
+        self.i_heater_ = index_map([lp.heater for lp in self.loops], model.input_names, "inputs", where)
+        index_map(outs, model.output_names, "outputs", where)
         first, rest = self.loops[0], self.loops[1:]
         self.trim_ = Trim(model, first.output, first.valve, first.valve_limits,
                           [DirectChannel(lp.output, lp.valve, lp.valve_limits) for lp in rest])
@@ -126,15 +132,16 @@ class FeedforwardPILag(Controller):
         self.n_trim_infeasible_ = 0
         self.n_trim_failed_ = 0
 
-    def _feedforward(self, d, r, u):
-        """Heater levels from the maps, valves trimmed for all loops: ``(heater (n,), valve (n,), result)``."""
+    def _feedforward(self, d_model, r_loops, u_model):
+        """Heater levels from the maps, valves trimmed for all loops (model input order):
+        ``(heater (n,), valve (n,), result)``."""
         heater = np.array([
-            float(lp.feedforward.heater(lp.features(d, r[lp.reference]))[0]) if lp.feedforward is not None else lp.heater_fixed
-            for lp in self.loops
+            float(lp.feedforward.heater(lp.features(d_model, r_loops[j]))[0]) if lp.feedforward is not None else lp.heater_fixed
+            for j, lp in enumerate(self.loops)
         ])
-        u = u.copy()
+        u = u_model.copy()
         u[self.i_heater_] = heater
-        res = self.trim_.solve(u, d, [r[lp.reference] for lp in self.loops], self.x_ss_, s_guess=self.s_ss_)
+        res = self.trim_.solve(u, d_model, r_loops, self.x_ss_, s_guess=self.s_ss_)
         if res.status == "failed":
             self.n_trim_failed_ += 1
             return heater, u[self.i_valve_], res
@@ -143,23 +150,28 @@ class FeedforwardPILag(Controller):
         self.x_ss_, self.s_ss_ = res.x, res.s
         return heater, res.u[self.i_valve_], res
 
-    def step(self, t, y, d, r):
+    def step(self, obs):
         t0 = time.perf_counter()
-        key = (tuple(np.round(d, 9)), tuple(np.round(r, 9)))
+        d_model = np.asarray(obs.d, dtype=float)[self.d_map_]
+        r_loops = np.asarray(obs.r, dtype=float)[self.r_idx_]
+        key = (tuple(np.round(d_model, 9)), tuple(np.round(r_loops, 9)))
         status = "ok"
         if key != self.key_:
-            self.ff_heater_, self.ff_valve_, res = self._feedforward(np.asarray(d, float), np.asarray(r, float), self.u_last_)
+            u_model = self.u_last_[self.u_to_model_]
+            self.ff_heater_, self.ff_valve_, res = self._feedforward(d_model, r_loops, u_model)
             self.key_ = key
             status = "ok" if res.status != "failed" else "trim_failed"
         u = self.u_last_.copy()
+        y = np.asarray(obs.y, dtype=float)
         for j, lp in enumerate(self.loops):
-            e = float(r[lp.reference]) - float(y[self.i_y_[j]])
-            u[self.i_valve_[j]] = self.valve_fb_[j].step(e, float(self.ff_valve_[j]))
+            e = float(r_loops[j]) - float(y[self.y_idx_[j]])
+            valve = self.valve_fb_[j].step(e, float(self.ff_valve_[j]))
             heat = float(self.ff_heater_[j])
             if self.heater_fb_[j] is not None:
                 heat = self.heater_fb_[j].step(e, heat)
-            if self.i_flow_[j] is not None and u[self.i_valve_[j]] * float(y[self.i_flow_[j]]) < lp.min_heater_flow:
+            if self.flow_idx_[j] is not None and valve * float(y[self.flow_idx_[j]]) < lp.min_heater_flow:
                 heat = 0.0
-            u[self.i_heater_[j]] = min(max(heat, lp.heater_limits[0]), lp.heater_limits[1])
-        # a failed trim keeps the last feedforward and is counted by the loop, which still acts on u
+            u[self.valve_u_[j]] = valve
+            u[self.heater_u_[j]] = min(max(heat, lp.heater_limits[0]), lp.heater_limits[1])
+        # a failed trim keeps the last feedforward: counted by its status, the loop still acts on u
         return ControlStep(u, SolveResult(True, status, 0, time.perf_counter() - t0))

@@ -16,8 +16,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from tmscal.control.base import ControlStep, Controller
-from tmscal.errors import ConfigError
+from tmscal.control.base import ControlStep, Controller, index_map
 from tmscal.results import SolveResult
 
 
@@ -44,28 +43,30 @@ class SplitRangePI(Controller):
         self.loops = list(loops)
         self.name = name
 
-    def reset(self, model, dt, u0):
-        super().reset(model, dt, u0)
-        try:
-            self.idx_ = [(model.output_names.index(lp.output), model.input_names.index(lp.valve),
-                          model.input_names.index(lp.heater)) for lp in self.loops]
-        except ValueError as exc:
-            raise ConfigError(f"controller {self.name!r} on model {model.name!r}: {exc}") from None
+    def reset(self, model, dt, u0, signals):
+        super().reset(model, dt, u0, signals)
+        where = f"controller {self.name!r}"
+        outs = [lp.output for lp in self.loops]
+        iy = index_map(outs, signals.outputs, "outputs", where)
+        ir = index_map(outs, signals.references, "references", where)
+        iv = index_map([lp.valve for lp in self.loops], signals.inputs, "inputs", where)
+        ih = index_map([lp.heater for lp in self.loops], signals.inputs, "inputs", where)
+        self.idx_ = list(zip(iy, ir, iv, ih))
         # start bumpless from the valve position given (cooling branch) or the heater power (heating)
         self.integral_ = []
-        for lp, (_, iv, ih) in zip(self.loops, self.idx_):
+        for lp, (_, _, v, h) in zip(self.loops, self.idx_):
             v_lo, v_hi = lp.valve_limits
             h_lo, h_hi = lp.heater_limits
-            if u0[ih] > h_lo:
-                self.integral_.append(min((u0[ih] - h_lo) / (h_hi - h_lo), 1.0))
+            if u0[h] > h_lo:
+                self.integral_.append(min((u0[h] - h_lo) / (h_hi - h_lo), 1.0))
             else:
-                self.integral_.append(max((u0[iv] - v_hi) / (v_hi - v_lo), -1.0))
+                self.integral_.append(max((u0[v] - v_hi) / (v_hi - v_lo), -1.0))
 
-    def step(self, t, y, d, r):
+    def step(self, obs):
         t0 = time.perf_counter()
         u = self.u_last_.copy()
-        for j, (lp, (iy, iv, ih)) in enumerate(zip(self.loops, self.idx_)):
-            e = float(r[lp.reference]) - float(y[iy])
+        for j, (lp, (iy, ir, iv, ih)) in enumerate(zip(self.loops, self.idx_)):
+            e = float(obs.r[ir]) - float(obs.y[iy])
             raw = lp.kp * e + self.integral_[j]
             sat = min(max(raw, -1.0), 1.0)
             tt = abs(lp.kp / lp.ki) if lp.ki else 1.0

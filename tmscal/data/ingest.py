@@ -154,7 +154,35 @@ def ingest(
                 cmap = _auto_map(raw, case_column)
             blocks.append(_block(raw, cmap, case_column, step, max_gap, multi_file=len(sources) > 1))
             advance(1)
-    return _assemble(name, blocks, cmap, step, max_gap, case_column, command_line)
+    jitter = None if step is not None else _jitter(blocks)
+    if jitter is not None:  # read again, resampled (the first pass consumed the raw columns)
+        step, reason = jitter
+        blocks = [_block(_read(path, cmap, case_column, sep, decimal), cmap, case_column, step, max_gap,
+                         multi_file=len(sources) > 1) for path in sources]
+    ds = _assemble(name, blocks, cmap, step, max_gap, case_column, command_line)
+    if jitter is not None:
+        ds.provenance["resampling"]["reason"] = reason
+    return ds
+
+
+JITTER_TOLERANCE = 0.05
+"""A time base whose steps all lie within this fraction of their median is *jittered* (a logger
+that samples at about a fixed rate) and is resampled on the median step, rounded to three
+significant digits, with a note; a more irregular one is kept as it is."""
+
+
+def _jitter(blocks: list[_Block]) -> tuple[float, str] | None:
+    """The step to resample a jittered recording on, and the note saying so (None: uniform or irregular)."""
+    steps = [np.diff(b.t)[b.case[1:] == b.case[:-1]] for b in blocks]
+    d = np.concatenate(steps) if steps else np.array([])
+    if not d.size or all(_uniform_step(b.case, b.t) is not None for b in blocks):
+        return None
+    med = float(np.median(d))
+    if not med > 0 or np.max(np.abs(d - med)) > JITTER_TOLERANCE * med:
+        return None
+    step = float(f"{med:.3g}")
+    return step, (f"the time steps vary from {d.min():.6g} to {d.max():.6g} s (jitter of at most {JITTER_TOLERANCE:.0%} "
+                  f"around {med:.6g} s): resampled on a {step:g} s step; pass --resample STEP to choose the step")
 
 
 def ingest_to_store(sources, *, name: str, store=None, force: bool = False, **options) -> tuple[Dataset, Path]:
@@ -241,12 +269,14 @@ def _read(path: Path, cmap, case_column, sep, decimal) -> RawSource:
 
 
 def _auto_map(raw: RawSource, case_column) -> cm.ChannelMap:
-    """Every column a channel of role ``output`` in the unit the file states."""
-    time = None if raw.signals else next((n for n in raw.names if _is_time_name(n)), None)
+    """Every column a channel of role ``output`` in the unit the file states (of the columns the
+    reader could read: a .mat file's empty or 2-D variables are not channels)."""
+    readable = [n for n in raw.names if n in raw.columns or n in raw.signals]
+    time = None if raw.signals else next((n for n in readable if _is_time_name(n)), None)
     channels = {}
     if time:
         channels[time] = {"role": "time", "source": time}
-    for n in raw.names:
+    for n in readable:
         if n in (time, case_column):
             continue
         if n in ("case", "t"):
@@ -291,7 +321,9 @@ def _numeric(raw: RawSource, column: str, values: np.ndarray) -> np.ndarray:
         return values
     if values.dtype.kind in "iub":
         return values.astype(float)
-    raise DataError(f"expected numbers, found {values.dtype} values", file=raw.path, column=column, row=raw.row(0))
+    text = pd.to_numeric(pd.Series(values, dtype="object"), errors="coerce").isna().to_numpy() & pd.notna(values)
+    i = int(np.argmax(text)) if text.any() else 0
+    raise DataError(f"expected a number, found {values[i]!r}", file=raw.path, column=column, row=raw.row(i))
 
 
 def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.ChannelSpec) -> np.ndarray:
@@ -361,6 +393,9 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
 
     cols = raw.columns
     n_rows = raw.n_rows
+    if case_column and case_column not in cols:
+        raise DataError(f"--case-column {case_column!r}: the file has no such column; it has {', '.join(raw.names)}",
+                        file=raw.path, column=case_column)
     if n_rows == 0:
         raise DataError("the file holds no samples", file=raw.path)
     if case_column:
@@ -456,6 +491,10 @@ def _median_step(s: _Stream) -> float:
     return float(np.median(d)) if d.size else np.inf
 
 
+MAX_RESAMPLED_FACTOR = 100
+"""Resampling may make at most this many times the recorded samples (or a million)."""
+
+
 def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Path):
     """All streams on one grid per case, spanning the time every stream covers.
 
@@ -469,6 +508,13 @@ def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Pa
     if (end < start).any():
         raise DataError(
             f"the channel groups' recordings do not overlap in time in case {int(np.argmax(end < start))}", file=path
+        )
+    n_grid = int(np.sum(np.floor((end - start) / step + 1e-9) + 1))
+    n_source = max(len(s.t) for s in streams)
+    if n_grid > max(MAX_RESAMPLED_FACTOR * n_source, 1_000_000):
+        raise ConfigError(
+            f"{path}: --resample {step:g} s would make {n_grid} samples from {n_source}; choose a step nearer the "
+            f"recording's own ({_median_step(streams[0]):g} s)"
         )
     g_case, t = R.grid(start, end, step)
     # one key for all cases: each case shifted past the previous one's end, so one
@@ -535,7 +581,7 @@ def _block(raw: RawSource, cmap: cm.ChannelMap, case_column, step, max_gap, *, m
         labels = [f"{raw.path.stem}:{label}" for label in labels]
     source = {
         "file": raw.path.name,
-        "path": str(raw.path),
+        "path": str(raw.path.resolve()),
         "sha256": file_sha256(raw.path),
         "bytes": raw.path.stat().st_size,
         "format": raw.format,
@@ -608,7 +654,7 @@ def _assemble(name, blocks: list[_Block], cmap: cm.ChannelMap, step, max_gap, ca
         "command_line": command_line,
         "sources": [dict(b.source, cases=list(range(off, off + len(b.labels)))) for b, off in zip(blocks, offsets)],
         "channel_map": None if cmap.path is None else {
-            "file": Path(cmap.path).name, "path": cmap.path, "sha256": file_sha256(Path(cmap.path)),
+            "file": Path(cmap.path).name, "path": str(Path(cmap.path).resolve()), "sha256": file_sha256(Path(cmap.path)),
         },
         "case_column": case_column,
         "max_gap": max_gap,

@@ -67,8 +67,8 @@ class Realism:
 
     def scaled(self, noise: float = 1.0, jitter: float = 1.0) -> "Realism":
         """Noise amplitudes times ``noise``, ripple amplitudes times ``jitter`` (0 turns either off)."""
-        if noise < 0 or jitter < 0:
-            raise ConfigError(f"noise and jitter scales must be >= 0, got {noise} and {jitter}")
+        if not (0 <= noise < float("inf") and 0 <= jitter < float("inf")):
+            raise ConfigError(f"noise and jitter scales must be finite and >= 0, got {noise} and {jitter}")
         return Realism(self.noise_T * noise, self.noise_flow * noise, self.jitter_T * jitter, self.jitter_flow * jitter)
 
 
@@ -262,6 +262,22 @@ def plant_params(seed: int, perturb: float) -> tuple[dict, dict]:
         rng = np.random.default_rng([seed, 0])
         plant, vehicle = bev.perturb(plant, perturb, rng), bev.perturb(vehicle, perturb, rng)
     return plant, vehicle
+
+
+def plant_draw(seed: int, perturb: float):
+    """:func:`plant_params` as a :class:`~tmscal.plants.registry.PlantDraw` (the vehicle in ``extras``)."""
+    from tmscal.plants.registry import PlantDraw
+
+    plant, vehicle = plant_params(seed, perturb)
+    return PlantDraw(plant, {"vehicle": vehicle})
+
+
+def cycle_loads(draw, ambient: float, *, cycle: str = CYCLE, duration_s: float | None = None, shift: int = 0,
+                aux_kW: float = 1.5) -> np.ndarray:
+    """The BEV's disturbances over a drive cycle for a closed loop: :func:`drive_disturbances` of a
+    :class:`~tmscal.plants.registry.PlantDraw` (the plant's parameters with recipe overrides, its vehicle)."""
+    return drive_disturbances(ambient, {**bev.nominal_params(), **draw.params}, draw.extras.get("vehicle") or nominal_vehicle(),
+                              aux_kW, cycle=cycle, shift=shift, duration_s=duration_s)
 
 
 def check_options(cases: int, perturb: float, ambients) -> tuple[float, ...]:

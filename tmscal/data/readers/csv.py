@@ -33,8 +33,10 @@ from tmscal.errors import ConfigError, DataError
 SEPARATORS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "\\t": "\t"}
 DECIMALS = (".", ",")
 SNIFF_LINES = 50
-BLOCK_BYTES = 16 << 20
+BLOCK_BYTES = 4 << 20
 """pyarrow's block: the unit streamed and converted at a time (and the longest row it takes)."""
+MAX_EXPECTED_ROWS = 1 << 23
+"""The most rows a numeric column's buffer starts with (it grows by half beyond)."""
 NULL_VALUES = frozenset(pacsv.ConvertOptions().null_values)
 _NUMBER = re.compile(r"^[+-]?(\d+([.,]\d*)?|[.,]\d+)([eE][+-]?\d+)?$")
 _DECIMAL_COMMA = re.compile(r"^[+-]?\d*,\d+([eE][+-]?\d+)?$")
@@ -141,7 +143,7 @@ def read(path: Path, *, columns=None, text_columns=(), sep=None, decimal=None) -
     text_cols = {
         n for n in wanted if n in text_columns and not all(_is_number(f.replace(decimal, ".")) or not f for f in sample[n])
     }
-    stream = _Stream(path, headers, raw, wanted, sep, decimal, skip, head.encoding, head.longest, line_of)
+    stream = _Stream(path, headers, raw, wanted, sep, decimal, skip, head.encoding, head.longest)
     try:
         out = stream.read(lambda n: pa.string() if n in text_cols else pa.float64(), convert=None)
     except _ConversionError:
@@ -166,19 +168,61 @@ class _ConversionError(Exception):
     """pyarrow refused to convert a cell: read again as text."""
 
 
+class _RowTooLong(Exception):
+    """A row did not fit in one block."""
+
+
 class _Stream:
     """The file's data rows, streamed block by block through pyarrow."""
 
-    def __init__(self, path, headers, raw, wanted, sep, decimal, skip, encoding, longest, line_of):
+    def __init__(self, path, headers, raw, wanted, sep, decimal, skip, encoding, longest):
         self.path, self.headers, self.raw, self.wanted = path, headers, raw, wanted
-        self.sep, self.decimal, self.skip, self.encoding, self.line_of = sep, decimal, skip, encoding, line_of
-        # a block must hold a whole row; rows far longer than the sampled ones are refused below
-        self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))
+        self.sep, self.decimal, self.skip, self.encoding = sep, decimal, skip, encoding
+        # a block must hold a whole row; a row far longer than the sampled ones is read again (read())
+        self.block = int(min(max(BLOCK_BYTES, 8 * 4 * longest), 4 * MAX_LINE_CHARS))  # bytes: 4 per character at most
+        # rows the file holds if its rows are like the sampled ones (capped: a guess, not a promise)
+        self.expected_rows = int(min(path.stat().st_size / max(longest * 0.8, 1.0) + 16, MAX_EXPECTED_ROWS))
 
     def read(self, types, convert) -> dict[str, np.ndarray]:
         """Every wanted column as numpy: ``convert(name, text cells, first row index)`` per block
-        when given, else pyarrow's own conversion (:class:`_ConversionError` if it refuses)."""
-        chunks: dict[str, list[np.ndarray]] = {n: [] for n in self.wanted}
+        when given, else pyarrow's own conversion (:class:`_ConversionError` if it refuses).
+        A row longer than a block (far longer than the sampled rows) is read again with blocks
+        four times as large, up to the longest line allowed."""
+        while True:
+            try:
+                return self._read(types, convert)
+            except _RowTooLong as exc:
+                too_long = self._too_long_line(exc.args[0])
+                if too_long is not None or self.block >= 4 * MAX_LINE_CHARS:
+                    raise too_long or self._parse_error(None) from None
+                self.block *= 4
+
+    def _too_long_line(self, rows_read: int) -> DataError | None:
+        """The error for a line beyond :data:`MAX_LINE_CHARS` in the block after ``rows_read``
+        data rows, if there is one (so a file of junk is refused without reading it in larger
+        blocks first)."""
+        with open(self.path, encoding=self.encoding, errors="replace", newline=None) as fh:
+            number, row, seen = 0, -1, 0
+            while seen < 2 * self.block:
+                line = fh.readline(MAX_LINE_CHARS + 1)
+                if not line:
+                    return None
+                number += 1
+                if number <= self.skip or not line.strip():
+                    continue
+                row += 1
+                if row < rows_read:
+                    continue
+                if len(line) > MAX_LINE_CHARS:
+                    return DataError(f"the line is longer than {MAX_LINE_CHARS >> 20} Mi characters; expected one "
+                                     f"sample per line", file=self.path, row=number)
+                seen += len(line)
+        return None
+
+    def _read(self, types, convert) -> dict[str, np.ndarray]:
+        columns = {n: _Column(self.expected_rows) for n in self.wanted}
+        pool = pa.default_memory_pool()
+        n_rows = 0
         try:
             reader = pacsv.open_csv(
                 self.path,
@@ -192,7 +236,6 @@ class _Stream:
                     strings_can_be_null=True,
                 ),
             )
-            n_rows = 0
             while True:
                 try:
                     batch = reader.read_next_batch()
@@ -200,17 +243,21 @@ class _Stream:
                     break
                 for n in self.wanted:
                     cells = batch.column(self.raw[n]).to_numpy(zero_copy_only=False)
-                    chunks[n].append(cells if convert is None else convert(n, cells, n_rows))
+                    columns[n].append(cells if convert is None else convert(n, cells, n_rows))
                 n_rows += batch.num_rows
+                del batch
+                pool.release_unused()  # arrow keeps freed blocks for reuse; the next block needs few
         except pa.ArrowInvalid as exc:
             if "conversion error" in str(exc) and convert is None:
                 raise _ConversionError from None
+            if "straddl" in str(exc):
+                raise _RowTooLong(n_rows) from None
             raise self._parse_error(exc) from None
         except UnicodeDecodeError as exc:
             raise DataError(f"not {self.encoding} text: {exc.reason}", file=self.path) from None
-        return {n: _concatenate(chunks.pop(n)) for n in list(chunks)}
+        return {n: columns.pop(n).array() for n in list(columns)}
 
-    def _parse_error(self, exc: Exception) -> DataError:
+    def _parse_error(self, exc: Exception | None) -> DataError:
         """A :class:`DataError` at the first line that is too long or whose field count differs
         from the header's; memory stays bounded however long the line."""
         with open(self.path, encoding=self.encoding, errors="replace", newline=None) as fh:
@@ -220,10 +267,10 @@ class _Stream:
                 if not line:
                     break
                 number += 1
-                if len(line) > MAX_LINE_CHARS or (len(line) >= self.block and number > self.skip):
+                if len(line) > MAX_LINE_CHARS:
                     return DataError(
-                        f"the line is longer than {min(MAX_LINE_CHARS, self.block) >> 20} Mi characters, far longer than "
-                        f"the rows before it; expected one sample per line", file=self.path, row=number,
+                        f"the line is longer than {MAX_LINE_CHARS >> 20} Mi characters; expected one sample per line",
+                        file=self.path, row=number,
                     )
                 if number <= self.skip or not line.strip():
                     continue
@@ -233,23 +280,41 @@ class _Stream:
                         f"expected {len(self.headers)} fields as in the header, found {len(row)}", file=self.path,
                         row=number,
                     )
-        return DataError(f"cannot parse as CSV: {str(exc).splitlines()[0]}", file=self.path)
+        reason = str(exc).splitlines()[0] if exc is not None else "a row longer than any block"
+        return DataError(f"cannot parse as CSV: {reason}", file=self.path)
 
 
-def _concatenate(chunks: list[np.ndarray]) -> np.ndarray:
-    """One array from a column's blocks, each block released as soon as it is copied."""
-    if len(chunks) == 1:
-        return chunks.pop()
-    if not chunks:
-        return np.zeros(0)
-    dtype = np.result_type(*chunks) if all(c.dtype.kind != "O" for c in chunks) else object
-    out = np.empty(sum(len(c) for c in chunks), dtype=dtype)
-    at = 0
-    while chunks:
-        c = chunks.pop(0)
-        out[at:at + len(c)] = c
-        at += len(c)
-    return out
+class _Column:
+    """A column filled block by block: numbers into one buffer grown as needed (one allocation
+    the size of the result, not many the size of a block, which the allocator would keep);
+    text into a list of blocks."""
+
+    def __init__(self, expected_rows: int):
+        self.expected, self.n = expected_rows, 0
+        self.buffer: np.ndarray | None = None
+        self.text: list[np.ndarray] = []
+
+    def append(self, cells: np.ndarray) -> None:
+        if cells.dtype.kind not in "fiub" or self.text:
+            self.text.append(cells)
+            return
+        if self.buffer is None:
+            self.buffer = np.empty(max(self.expected, len(cells)), dtype=float)
+        if self.n + len(cells) > len(self.buffer):
+            grown = np.empty(max(int(len(self.buffer) * 1.5), self.n + len(cells)), dtype=float)
+            grown[: self.n] = self.buffer[: self.n]
+            self.buffer = grown
+        self.buffer[self.n: self.n + len(cells)] = cells
+        self.n += len(cells)
+
+    def array(self) -> np.ndarray:
+        if self.text:  # a text column (timestamps, labels): its blocks joined, numbers and all
+            head = [] if self.buffer is None else [self.buffer[: self.n].astype(object)]
+            return np.concatenate(head + self.text) if head or len(self.text) > 1 else self.text[0]
+        if self.buffer is None:
+            return np.zeros(0)
+        self.buffer.resize(self.n, refcheck=False)  # in place: the memory past n is given back
+        return self.buffer
 
 
 def _unit_row(fields: list[str]) -> list[str] | None:

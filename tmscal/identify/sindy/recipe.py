@@ -1,5 +1,9 @@
 """The ``kind = "sindy"`` recipe of ``tmscal identify``: every step of the pipeline, selectable.
 
+The sections every identify kind has (``[filter]``, ``[derivatives]``, ``[split]``,
+``[evaluate]``, ``[[ladder]]``, ``[[compare]]``) come from :class:`~tmscal.identify.spec.IdentifyRecipe`;
+the rest are SINDy's own.
+
 Sections (all optional except what the dataset cannot supply)::
 
     kind = "sindy"
@@ -16,8 +20,13 @@ Sections (all optional except what the dataset cannot supply)::
     [stability]       contraction constraints on the state equations (opt-in)
     [models]          "global", "per_configuration" or both (chosen on validation)
     [structure]       fixed linear relations among outputs, correlation, state reduction
+    [[ladder]]        structures (``--set``-style overrides) tried on validation; the best is refitted
     [[compare]]       variants of this recipe (``--set``-style overrides) fitted on the same split
-    [evaluate]        other datasets to free-run the selected model on
+    [evaluate]        other datasets to free-run the final model on, and where free runs start
+
+Settings that are times or sample counts (filter.window, derivatives.options.window_length,
+refine.segment_s and n_segments, input_lags.grid_s) may be ``"auto"``: read from the data's
+scales (:mod:`tmscal.identify.scales`).
 
 Thresholds: with ``normalize_columns`` (default) each library column is divided by its norm
 ``‖θ_j‖ = √N·rms(θ_j)``, and with ``normalize_targets`` (default) each target by its rms, so
@@ -33,19 +42,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from tmscal.recipes import Recipe, Section, register
-
-
-class FilterSpec(Section):
-    kind: Literal["none", "forward", "centred"] = "none"
-    window: int = Field(default=1, ge=1)
-    channels: list[str] | None = Field(default=None, description="default: states and outputs")
-
-    @model_validator(mode="after")
-    def _odd_centred(self):
-        if self.kind == "centred" and self.window % 2 == 0:
-            raise ValueError(f"a centred moving average needs an odd window, got {self.window}")
-        return self
+from tmscal.identify.spec import AUTO, IdentifyRecipe
+from tmscal.recipes import Section
 
 
 class RescaleSpec(Section):
@@ -67,11 +65,6 @@ class ScalingSpec(Section):
     rescale: dict[str, RescaleSpec] = Field(default_factory=dict)
     normalize_columns: bool = True
     normalize_targets: bool = True
-
-
-class DerivativeSpec(Section):
-    method: Literal["central", "smoothed_fd", "spline", "spectral"] = "central"
-    options: dict[str, Any] = Field(default_factory=dict)
 
 
 class InverseSpec(Section):
@@ -103,30 +96,43 @@ class OptimizerSpec(Section):
 
 
 class InputLagsSpec(Section):
-    channels: list[str] = Field(
+    channels: list[str] | Literal["all"] = Field(
         default_factory=list,
-        description="inputs read through a first-order actuator lag tau*z' = u - z (exact for held commands)",
+        description="inputs read through a first-order actuator lag tau*z' = u - z (exact for held commands), "
+                    "each tau chosen from grid_s; \"all\": every input",
     )
-    grid_s: list[float] = Field(
+    grid_s: list[float] | AUTO = Field(
         default_factory=lambda: [0.25 * k for k in range(21)],
         description="time constants (s) tried per channel; each is chosen by the least-squares fit of the output "
-                    "equations (the state equations without outputs) on training data, scored on validation",
+                    "equations (the state equations without outputs) on training data, scored on validation; "
+                    "\"auto\": 0 and eight from the step to twice the slowest time constant",
     )
+    fixed: dict[str, float] = Field(default_factory=dict, description="inputs with a given time constant (s), not chosen")
     sweeps: int = Field(default=2, ge=1, description="coordinate-descent passes over the channels")
 
     @field_validator("grid_s")
     @classmethod
     def _grid(cls, v):
+        if v == "auto":
+            return v
         if not v or any(not (np.isfinite(t) and t >= 0) for t in v):
-            raise ValueError("input_lags.grid_s must be a non-empty list of time constants >= 0")
+            raise ValueError("input_lags.grid_s must be a non-empty list of time constants >= 0, or \"auto\"")
         return sorted(set(float(t) for t in v))
+
+    @field_validator("fixed")
+    @classmethod
+    def _fixed(cls, v):
+        bad = [k for k, t in v.items() if not (np.isfinite(t) and t >= 0)]
+        if bad:
+            raise ValueError(f"input_lags.fixed.{bad[0]} must be a time constant >= 0 (s), got {v[bad[0]]}")
+        return v
 
 
 class StabilitySpec(Section):
     contraction: bool = Field(
         default=False,
         description="refit each state equation on its sparse support so that the Jacobian's row log norm "
-                    "J_ii + sum_j (s_j/s_i)|J_ij| stays <= margin at sampled training points (tmscal.identify.stability)",
+                    "J_ii + sum_j (s_j/s_i)|J_ij| stays <= margin at sampled training points (tmscal.identify.sindy.stability)",
     )
     margin: float = Field(default=0.0, description="largest row log norm allowed (1/s); 0: non-expansive")
     weights: Literal["equal", "std"] = Field(
@@ -137,23 +143,14 @@ class StabilitySpec(Section):
     max_rounds: int = Field(default=60, ge=1, description="cutting-plane rounds per state equation")
 
 
-class SplitSpec(Section):
-    by: Literal["case", "time"] = "case"
-    fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    stratify: list[str] = Field(default_factory=lambda: ["configuration", "climate"])
-
-    @field_validator("fractions")
-    @classmethod
-    def _sum_one(cls, v):
-        if any(f <= 0 for f in v) or abs(sum(v) - 1) > 1e-9:
-            raise ValueError(f"split fractions must be three positive numbers summing to 1, got {list(v)}")
-        return v
-
-
 class RefineSpec(Section):
     enabled: bool = True
-    segment_s: float = Field(default=120.0, gt=0)
-    n_segments: int = Field(default=150, ge=1)
+    segment_s: float | list[float] | AUTO = Field(
+        default=120.0, description="seconds per segment; a list: each tried, the best on validation kept; \"auto\": five "
+                                   "slowest time constants and the longest training piece")
+    n_segments: int | list[int] | AUTO = Field(
+        default=150, description="segments drawn (one per segment_s when it is a list), or \"auto\": enough to cover the "
+                                 "training data twice")
     max_iter: int = Field(default=30, ge=1)
     ridge: float = Field(default=1e-4, ge=0)
     mode: Literal["coupled", "decoupled"] = Field(
@@ -162,6 +159,29 @@ class RefineSpec(Section):
                     "state's equation on its own free run with the other states measured (one small problem per state)",
     )
     max_terms: int = Field(default=200, ge=1, description="coupled mode: refine the selected sparse model only up to this many active terms")
+    starts: list[Literal["sparse", "relaxation"]] = Field(
+        default_factory=lambda: ["sparse"],
+        description="where refinement starts: the best sparse fit, and/or 'relaxation' (each state relaxing with the "
+                    "data's slowest time constant towards its static least-squares fit on the inputs: stable whatever "
+                    "the derivative estimates); each refined model competes on validation")
+    @model_validator(mode="after")
+    def _positive(self):
+        seg = [] if self.segment_s == "auto" else np.atleast_1d(self.segment_s).tolist()
+        nseg = [] if self.n_segments == "auto" else np.atleast_1d(self.n_segments).tolist()
+        if self.segment_s != "auto" and (not seg or any(not v > 0 for v in seg)):
+            raise ValueError(f"refine.segment_s must be > 0 (or a list of such), or \"auto\", got {self.segment_s}")
+        if self.n_segments != "auto" and (not nseg or any(v < 1 for v in nseg)):
+            raise ValueError(f"refine.n_segments must be >= 1 (or a list of such), or \"auto\", got {self.n_segments}")
+        if len(nseg) > 1 and len(nseg) != len(seg):
+            raise ValueError(f"refine.n_segments gives {len(nseg)} values for {len(seg)} segment lengths")
+        return self
+
+    def horizons(self) -> list[tuple[float, int]]:
+        """``(segment_s, n_segments)`` of each refinement tried."""
+        seg = np.atleast_1d(self.segment_s).tolist()
+        nseg = np.atleast_1d(self.n_segments).tolist()
+        return [(float(a), int(nseg[min(i, len(nseg) - 1)])) for i, a in enumerate(seg)]
+
     prefer: Literal["validation", "refined"] = Field(
         default="validation",
         description="'validation': the refined model competes with the sparse ones on validation error; "
@@ -196,28 +216,13 @@ class StructureSpec(Section):
     reduce_threshold: float = Field(default=0.98, gt=0, le=1)
 
 
-class CompareSpec(Section):
-    name: str
-    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
-
-
-class EvaluateSpec(Section):
-    datasets: list[str] = Field(default_factory=list)
-
-
-@register("sindy", "identify")
-class SindyRecipe(Recipe):
-    filter: FilterSpec = Field(default_factory=FilterSpec)
+class SindyRecipe(IdentifyRecipe):
     scaling: ScalingSpec = Field(default_factory=ScalingSpec)
-    derivatives: DerivativeSpec = Field(default_factory=DerivativeSpec)
     library: LibrarySpec = Field(default_factory=LibrarySpec)
     output_library: LibrarySpec = Field(default_factory=lambda: LibrarySpec(degree=1))
     optimizer: OptimizerSpec = Field(default_factory=OptimizerSpec)
-    split: SplitSpec = Field(default_factory=SplitSpec)
     refine: RefineSpec = Field(default_factory=RefineSpec)
     input_lags: InputLagsSpec = Field(default_factory=InputLagsSpec)
     stability: StabilitySpec = Field(default_factory=StabilitySpec)
     models: ModelsSpec = Field(default_factory=ModelsSpec)
     structure: StructureSpec = Field(default_factory=StructureSpec)
-    compare: list[CompareSpec] = Field(default_factory=list)
-    evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
