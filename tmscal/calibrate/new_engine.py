@@ -52,8 +52,16 @@ class RecalibrationRun:
     notes: list = field(default_factory=list)
 
 
-def find_calibration(baseline: str, out_root) -> Path:
-    """A calibration artifact: a ``calibration.json``, a run directory, or a recipe stem's latest run."""
+def find_calibration(baseline: str, out_root, store=None) -> Path:
+    """The old calibration: an engine's newest (engine store), a ``calibration.json``, a run
+    directory, or a recipe stem's latest run."""
+    from tmscal import engines
+
+    try:
+        if engines.locate(baseline, store) is not None:
+            return engines.latest(baseline, "calibration", store).file
+    except ConfigError:  # not an engine name at all: a path
+        pass
     p = Path(baseline)
     candidates = [p] if p.suffix == ".json" else [p / "artifacts" / "calibration.json", p / "calibration.json",
                                                     Path(out_root) / baseline / "latest" / "artifacts" / "calibration.json"]
@@ -104,13 +112,14 @@ def recalibrate_run(recipe: CalibrateRecipe, ctx) -> RecalibrationRun:
     rc = recipe.recalibration
     if recipe.svm.features != "heat_flow":
         raise ConfigError("recalibration needs the engine-independent feedforward: svm.features = 'heat_flow'")
-    if not rc.dataset or not rc.baseline:
+    logs = rc.dataset or recipe.dataset
+    if not logs or not rc.baseline:
         raise ConfigError("--engine new needs --dataset LOGS (the new engine's closed-loop logs) and --baseline OLD")
     wall = {}
     t0 = time.perf_counter()
-    old = Calibration.load(find_calibration(rc.baseline, ctx.out_root))
+    old = Calibration.load(find_calibration(rc.baseline, ctx.out_root, ctx.store))
     old_model = old.design_model(out_root=ctx.out_root, store=ctx.store)
-    ds = data_store.load(rc.dataset, ctx.store)
+    ds = data_store.load(logs, ctx.store)
     a = recipe.analysis
     if not a.engine_states or not a.inlet_states:
         raise ConfigError("recalibration needs [analysis] engine_states and inlet_states (the engine block of the model)")
@@ -315,3 +324,31 @@ def document(run: RecalibrationRun, m: dict) -> Document:
     s2 = doc.section("Timing")
     s2.tables.append(Table("Wall time [s]", ["stage", "s"], [[k, v] for k, v in run.wall_s.items()]))
     return doc
+
+
+def register(run: RecalibrationRun, m: dict, ctx) -> dict | None:
+    """Register the new engine under ``[recalibration] name`` (default: the dataset's): its model
+    (the old model's artifact kind with the new coefficients) and its calibration. Only a design
+    model stored as an artifact can be registered; a plant's equations leave the run's artifact."""
+    import json
+
+    from tmscal import engines
+    from tmscal.models.artifacts import save_model
+
+    ref = run.old.model.get("ref", {})
+    path = ref.get("artifact")
+    if not path:
+        run.notes.append("the old design model is not an artifact (a plant's equations): the new engine is not registered")
+        return None
+    doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    kind, build = doc["payload"]["kind"], doc["payload"].get("build", {})
+    name = run.new.engine
+    source = {"command": "calibrate", "recalibration": True, "recipe": run.recipe.name, "dataset": run.dataset,
+              "baseline": run.recipe.recalibration.baseline}
+    model_entry = engines.add(name, "model", lambda stem: save_model(stem.with_suffix(".json"), run.new_model, kind, build),
+                              {"source": source, "heat_rejection": m["a_identified"]}, ctx.store)
+    run.new.model = {**run.new.model, "ref": {**ref, "artifact": str(model_entry.file)}, "params": {}}
+    cal_entry = engines.add(name, "calibration", lambda stem: run.new.save(stem.with_suffix(".json")),
+                            {"source": source, "figures": {k: m.get(k) for k in ("rmse_after", "rmse_nominal")}}, ctx.store)
+    return {"name": name, "model_version": model_entry.version, "calibration_version": cal_entry.version,
+            "file": str(cal_entry.file)}

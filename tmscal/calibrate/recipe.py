@@ -166,10 +166,9 @@ class Fig14Recipe(Section):
 class RecalibrationRecipe(Section):
     """§VI: recalibrate for a new engine from its closed-loop logs (``--engine new``)."""
 
-    engine: str | None = Field(default=None, description='"new" recalibrates from [recalibration] dataset')
-    dataset: str | None = Field(default=None, description="closed-loop logs of the new engine")
-    baseline: str | None = Field(default=None, description="the old calibration: calibration.json, a run directory "
-                                 "or a recipe stem (its latest run)")
+    dataset: str | None = Field(default=None, description="closed-loop logs of the new engine (default: the recipe's dataset)")
+    baseline: str | None = Field(default=None, description="the old engine (engine store), or its calibration: a "
+                                 "calibration.json, a run directory or a recipe stem (its latest run)")
     name: str | None = Field(default=None, description="the new engine's name (default: the dataset's)")
     inlets: dict[str, str] = Field(default_factory=dict, description="loop name -> logged engine inlet temperature")
     burn_in_s: float = Field(default=60.0, ge=0)
@@ -189,7 +188,10 @@ class AnalysisRecipe(Section):
 
 @register("fitness-svm", "calibrate")
 class CalibrateRecipe(Recipe):
-    model: ModelRef
+    engine: str | None = Field(default=None, description="an engine of the engine store to calibrate (its newest model "
+                               "is the design model, the calibration is added to it), or \"new\" to recalibrate from "
+                               "logs (dataset) against [recalibration] baseline")
+    model: ModelRef | None = Field(default=None, description="the design model; with engine = NAME the engine's newest model")
     plant: PlantRecipe = Field(default_factory=PlantRecipe)
     signals: SignalNames = Field(default_factory=SignalNames)
     loops: list[LoopRecipe]
@@ -204,6 +206,8 @@ class CalibrateRecipe(Recipe):
 
     @model_validator(mode="after")
     def _loops(self):
+        if self.model is None and self.engine is None:
+            raise ValueError("give the design model: [model] (run, artifact or plant) or engine = NAME")
         names = [lp.name for lp in self.loops]
         if not names or len(set(names)) != len(names):
             raise ValueError(f"loops must have distinct names, got {names}")

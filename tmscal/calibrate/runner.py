@@ -183,10 +183,11 @@ def run(recipe: CalibrateRecipe, ctx: RunContext) -> CalibrationRun:
 
     t_all = time.perf_counter()
     wall = {}
-    resolved = resolve_model(recipe.model, out_root=ctx.out_root, store=ctx.store)
+    ref = design_ref(recipe, ctx.store)
+    resolved = resolve_model(ref, out_root=ctx.out_root, store=ctx.store)
     model = resolved.model
-    model_info = {"source": recipe.model.describe(), "name": model.name, **_provenance(resolved),
-                  "ref": recipe.model.model_dump(exclude_none=True)}
+    model_info = {"source": ref.describe() + (f" (engine {recipe.engine})" if recipe.engine else ""), "name": model.name,
+                  **_provenance(resolved), "ref": ref.model_dump(exclude_none=True)}
     plant = plant_model(recipe.plant.name, _plant_params(recipe))
     setups = loop_setups(model, recipe)
     t0 = time.perf_counter()
@@ -211,6 +212,23 @@ def run(recipe: CalibrateRecipe, ctx: RunContext) -> CalibrationRun:
     wall["total_s"] = time.perf_counter() - t_all
     return CalibrationRun(recipe, model, model_info, plant, setups, coupling, authority, fig8, loops, calibration, cases,
                           runs, sens, wall)
+
+
+def design_ref(recipe: CalibrateRecipe, store=None):
+    """The design model's reference: ``[model]``, or the newest model of ``engine``."""
+    from tmscal import engines
+    from tmscal.models.reference import ModelRef
+
+    if recipe.engine and recipe.engine != "new":
+        return ModelRef(artifact=str(engines.latest(recipe.engine, "model", store).file), commands=False)
+    return recipe.model
+
+
+def register_calibration(name: str, calibration: Calibration, meta: dict, store=None):
+    """Add ``calibration`` as a new ``calibration`` version of engine ``name`` (never over the last)."""
+    from tmscal import engines
+
+    return engines.add(name, "calibration", lambda stem: calibration.save(stem.with_suffix(".json")), meta, store)
 
 
 def _plant_params(recipe: CalibrateRecipe) -> dict:
@@ -272,7 +290,7 @@ def _warn(run: CalibrationRun, ctx: RunContext) -> None:
 
 @runner("fitness-svm")
 def run_fitness_svm(recipe: CalibrateRecipe, ctx: RunContext):
-    if recipe.recalibration.engine == "new":
+    if recipe.engine == "new":
         from tmscal.calibrate import new_engine
 
         rec = new_engine.recalibrate_run(recipe, ctx)
@@ -281,12 +299,18 @@ def run_fitness_svm(recipe: CalibrateRecipe, ctx: RunContext):
         if ctx.artifacts is not None:
             rec.new.save(ctx.artifacts / "calibration.json")
         m = new_engine.metrics(rec)
+        m["engine"] = new_engine.register(rec, m, ctx)
         return m, new_engine.document(rec, m), rec.dataset
-    if recipe.recalibration.engine not in (None, ""):
-        raise ConfigError(f"recalibration.engine = {recipe.recalibration.engine!r}: only 'new' is known here")
     res = run(recipe, ctx)
     _warn(res, ctx)
     if ctx.artifacts is not None:
         res.calibration.save(ctx.artifacts / "calibration.json")
     metrics = report.metrics(res)
+    if recipe.engine:
+        res.calibration.engine = recipe.engine
+        entry = register_calibration(recipe.engine, res.calibration, {
+            "source": {"command": "calibrate", "kind": recipe.kind, "recipe": recipe.name},
+            "figures": {"svm_accuracy": metrics["svm_accuracy"], "svm_stored_values": metrics["svm_stored_values"],
+                        "median_rmse_ratio": metrics["median_rmse_ratio"]}}, ctx.store)
+        metrics["engine"] = {"name": entry.engine, "version": entry.version, "file": str(entry.file)}
     return metrics, report.document(res, metrics), None
