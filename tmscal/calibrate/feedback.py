@@ -192,13 +192,23 @@ def lqg_compensator(plant: control.StateSpace, spans, weights: LQGWeights) -> co
 
 
 def response(sys: control.StateSpace, w, output: int = 0, input: int = 0) -> np.ndarray:
-    """Frequency response of one channel at ``w`` (rad/s), complex, shape (n_w,)."""
+    """Frequency response of one channel at ``w`` (rad/s), complex, shape (n_w,).
+
+    Through the eigen-decomposition of ``A`` (one per call, then O(n) per frequency); a
+    defective or ill-conditioned ``A`` falls back to one linear solve per frequency."""
     A, B, C, D = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
     w = np.asarray(w, dtype=float).reshape(-1)
     n = A.shape[0]
+    if n == 0:
+        return np.full(len(w), D[output, input], dtype=complex)
+    lam, V = np.linalg.eig(A)
+    if np.linalg.cond(V) < 1e8:
+        left = C[output] @ V
+        right = np.linalg.solve(V, B[:, input])
+        return (left * right) @ (1.0 / (1j * w[None, :] - lam[:, None])) + D[output, input]
     out = np.empty(len(w), dtype=complex)
     for k, wk in enumerate(w):
-        out[k] = (C[output] @ np.linalg.solve(1j * wk * np.eye(n) - A, B[:, input]) if n else 0.0) + D[output, input]
+        out[k] = C[output] @ np.linalg.solve(1j * wk * np.eye(n) - A, B[:, input]) + D[output, input]
     return out
 
 
@@ -224,7 +234,7 @@ def crossover(L_of_w, w_lo=1e-5, w_hi=1e2, n=2000) -> float:
     return float(np.exp(brentq(lambda lw: np.log(np.abs(L_of_w(np.array([np.exp(lw)]))[0])), np.log(w[i]), np.log(w[i + 1]))))
 
 
-def margins(L_of_w, w_lo=1e-6, w_hi=1e3, n=4000) -> Margins:
+def margins(L_of_w, w_lo=1e-6, w_hi=1e3, n=1500) -> Margins:
     """Gain and phase margins of a loop from its frequency response ``L_of_w(w) -> complex``.
 
     Gain crossovers (``|L| = 1``) and phase crossovers (``Im L = 0`` with ``Re L < 0``) are
@@ -316,24 +326,47 @@ def design_feedback(lin: LinearModel, inputs: list[int], input_names: list[str],
     band (``band_decades`` wide, centred on the LQG loop's crossover at the first input).
 
     ``min_delay_margin`` (s): the model knows nothing of the rig's sensor and actuator lags and
-    transport delays; while the fitted loop tolerates less pure delay than this (``PM / ω_c``),
-    the input weight is raised fourfold and the design repeated (at most ``max_raises`` times)."""
+    transport delays. When the fitted loop tolerates less pure delay than this (``PM / ω_c``),
+    the input weight is raised: fourfold until the requirement holds (at most ``max_raises``
+    times), then bisected (in log) to the weight where it just holds, so the gains move smoothly
+    with the model rather than in fourfold jumps."""
     plant = plant_channels(lin, inputs, output)
     notes = []
-    for k in range(max_raises + 1):
-        design = _design_once(plant, spans, weights, band_decades, input_names)
-        if design.delay_margin >= min_delay_margin:
+    design = _design_once(plant, spans, weights, band_decades, input_names)
+    if design.delay_margin >= min_delay_margin:
+        return _complete(design)
+    lo, hi = np.log(weights.input), None
+    for k in range(max_raises):
+        trial = _with_input(weights, np.exp(lo) * 4.0)
+        d = _design_once(plant, spans, trial, band_decades, input_names)
+        if d.delay_margin >= min_delay_margin:
+            hi, best = np.log(trial.input), d
             break
-        if k == max_raises:
-            notes.append(f"delay margin {design.delay_margin:.1f} s is still below {min_delay_margin:g} s after {k} raises")
-            break
-        notes.append(f"delay margin {design.delay_margin:.1f} s < {min_delay_margin:g} s at input weight {weights.input:g}: raised")
-        weights = LQGWeights(weights.output, weights.integral, 4.0 * weights.input, weights.process_noise, weights.measurement_noise)
-    design.notes = notes
-    return design
+        lo, design = np.log(trial.input), d
+    if hi is None:
+        design.notes = [f"delay margin {design.delay_margin:.1f} s is still below {min_delay_margin:g} s at input weight "
+                        f"{np.exp(lo):g}"]
+        return _complete(design)
+    while best.delay_margin > 1.05 * min_delay_margin and hi - lo > 0.05:  # within 5 % of the requirement
+        mid = 0.5 * (lo + hi)
+        d = _design_once(plant, spans, _with_input(weights, np.exp(mid)), band_decades, input_names)
+        if d.delay_margin >= min_delay_margin:
+            hi, best = mid, d
+        else:
+            lo = mid
+    notes.append(f"input weight raised from {weights.input:g} to {np.exp(hi):.4g} for a delay margin of "
+                 f"{best.delay_margin:.1f} s (>= {min_delay_margin:g} s)")
+    best.notes = notes
+    return _complete(best)
+
+
+def _with_input(w: LQGWeights, value: float) -> LQGWeights:
+    return LQGWeights(w.output, w.integral, float(value), w.process_noise, w.measurement_noise)
 
 
 def _design_once(plant, spans, weights: LQGWeights, band_decades: float, input_names) -> FeedbackDesign:
+    """One LQG design and its PI + lag fits; the margins of the fitted loop (what the delay margin
+    needs). :func:`_complete` adds the LQG loop's margins and python-control's."""
     comp = lqg_compensator(plant, spans, weights)
     L0 = loop_transfer(plant, comp, None, 0)
     wc = crossover(lambda w: response(L0, w))
@@ -343,8 +376,12 @@ def _design_once(plant, spans, weights: LQGWeights, band_decades: float, input_n
     band = (wc / half, wc * half)
     fits = [fit_pi_lag(lambda w, j=j: response(comp, w, output=j), band) for j in range(len(input_names))]
     L_fit = loop_transfer(plant, None, fits, 0)
-    design = FeedbackDesign(plant, list(input_names), comp, fits,
-                            margins(lambda w: response(L0, w)), margins(lambda w: response(L_fit, w)), weights=weights)
+    return FeedbackDesign(plant, list(input_names), comp, fits, None, margins(lambda w: response(L_fit, w)), weights=weights)
+
+
+def _complete(design: FeedbackDesign) -> FeedbackDesign:
+    L0, L_fit = design.loop("lqg"), design.loop("pilag")
+    design.margins_lqg = margins(lambda w: response(L0, w))
     design.margins_control = {"lqg": control_margins(L0), "pilag": control_margins(L_fit)}
     return design
 

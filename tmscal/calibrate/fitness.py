@@ -286,9 +286,10 @@ def fitness_values(I_u_plus, I_u_minus, I_d_plus, I_d_minus, eta: float):
     return F_r, F_d, F
 
 
-def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: int, i_y: int, jit: bool = False) -> ca.Function:
-    """``(X0[n_x, m], U[n_u, m], D[n_d, m], p) -> Y[n_steps + 1, m]``: output ``i_y`` of ``m``
-    open-loop runs from ``X0`` with inputs held, at samples ``0, dt, ..., n_steps dt``."""
+def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: int, jit: bool = False) -> ca.Function:
+    """``(X0[n_x, m], U[n_u, m], D[n_d, m], p) -> Y[n_y, (n_steps + 1) m]``: every output of ``m``
+    open-loop runs from ``X0`` with inputs held, at samples ``0, dt, ..., n_steps dt`` (column
+    block ``k`` of ``m`` columns is sample ``k``). One function serves every loop of the model."""
 
     def build():
         step = step_function(model, dt, substeps).map(m)
@@ -297,13 +298,13 @@ def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: 
         U, D = ca.MX.sym("U", model.nu, m), ca.MX.sym("D", model.nd, m)
         P = ca.MX.sym("p", len(model.params))
         Pm = ca.repmat(P, 1, m)
-        one = ca.Function("one", [X, U, D, P], [step(X, U, D, Pm), out(X, U, D, Pm)[i_y, :]])
+        one = ca.Function("one", [X, U, D, P], [step(X, U, D, Pm), out(X, U, D, Pm)])
         acc = one.mapaccum("acc", n_steps + 1, [0], [0])
         _, Y = acc(X, ca.repmat(U, 1, n_steps + 1), ca.repmat(D, 1, n_steps + 1), ca.repmat(P, 1, n_steps + 1))
         opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}} if jit else {}
-        return ca.Function(casadi_name(model.name, "responses"), [X, U, D, P], [ca.reshape(Y, m, n_steps + 1).T], opts)
+        return ca.Function(casadi_name(model.name, "responses"), [X, U, D, P], [Y], opts)
 
-    return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), int(i_y), bool(jit)), model, build)
+    return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), bool(jit)), model, build)
 
 
 def _weighted_gains(model: Model, x, u, d, i_y: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
@@ -419,8 +420,9 @@ def _integrals(problem: FitnessProblem, d0, states, inputs, feasible, I):
         # the fastest of the runs: actuators stepped to their limits change the flows
         lam = np.concatenate([np.linalg.eigvals(linearise(m, X0[i], U[i], D[i]).A) for i in range(4 * len(ks))])
         substeps = choose_substeps(lam, spec.dt)
-    fn = _response_function(m, spec.dt, int(substeps), spec.n_steps, n_runs, problem.i_y, spec.jit)
-    Y = np.asarray(fn(np.array(X0).T, np.array(U).T, np.array(D).T, m.p))  # (n_steps + 1, n_runs)
+    fn = _response_function(m, spec.dt, int(substeps), spec.n_steps, n_runs, spec.jit)
+    Y_all = np.asarray(fn(np.array(X0).T, np.array(U).T, np.array(D).T, m.p))  # (n_y, (n_steps + 1) n_runs)
+    Y = Y_all[problem.i_y].reshape(spec.n_steps + 1, n_runs)
     t = np.arange(spec.n_steps + 1) * spec.dt
     n_failed = 0
     for j, k in enumerate(ks):
