@@ -56,7 +56,7 @@ def test_fitness_matches_closed_form(w, sp):
 def test_optimum_balances_up_and_down_authority():
     """F = min(I+, I-)² / I_d peaks where I+ = I-: the heater level u_h* solving it in closed form."""
     w, sp = 10.0, 60.0
-    res = evaluate_condition(problem(levels=41), [w], sp)
+    res = evaluate_condition(problem(levels=41, dt=0.5), [w], sp)
     _, I_up, I_um, _, _, _, _ = hand(w, sp, res.slow)
     star = np.argmin(np.abs(I_up - I_um))
     assert res.best in (star - 1, star, star + 1) and res.optimal_class == CLASS_BETWEEN
@@ -108,7 +108,10 @@ def test_fitness_grid_on_a_local_dask_cluster_equals_serial():
     rng = np.random.default_rng(5)
     cond, sp = rng.uniform(0, 30, size=(6, 1)), rng.uniform(40, 80, size=6)
     serial = fitness_grid(pr, cond, sp, chunk=2)
-    with Executor(jobs=2, scheduler="local") as ex:
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster, \
+            Executor(scheduler=cluster.scheduler_address) as ex:
         dask = fitness_grid(pr, cond, sp, executor=ex, chunk=2)
     for a, b in zip(serial.results, dask.results):
         np.testing.assert_array_equal(a.F, b.F)

@@ -17,7 +17,7 @@ from tmscal.calibrate.feedback import PILag
 from tmscal.calibrate.feedforward import FeatureMap, SVMFeedforward
 from tmscal.control.pilag import FeedforwardPILag, LoopDesign
 from tmscal.control.split_range import SplitRangeLoop, SplitRangePI
-from tmscal.errors import ArtifactError
+from tmscal.errors import ArtifactError, ConfigError, NotFoundError
 from tmscal.models.artifacts import ArtifactSpec, load_artifact, save_artifact
 
 SPEC = ArtifactSpec(
@@ -131,3 +131,23 @@ class Calibration:
             SplitRangeLoop(lp.output, lp.valve, lp.heater, lp.reference, lp.baseline_kp, lp.baseline_ki, lp.valve_limits,
                            lp.heater_limits) for lp in self.loops], name="baseline")
         return new, base
+
+
+def find_calibration(baseline: str, out_root, store=None) -> Path:
+    """The old calibration: an engine's newest (engine store), a ``calibration.json``, a run
+    directory, or a recipe stem's latest run."""
+    from tmscal import engines
+
+    try:
+        if engines.locate(baseline, store) is not None:
+            return engines.latest(baseline, "calibration", store).file
+    except ConfigError:  # not an engine name at all: a path
+        pass
+    p = Path(baseline)
+    candidates = [p] if p.suffix == ".json" else [p / "artifacts" / "calibration.json", p / "calibration.json",
+                                                    Path(out_root) / baseline / "latest" / "artifacts" / "calibration.json"]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise NotFoundError(f"baseline calibration {baseline!r}: none of {[str(c) for c in candidates]} exists "
+                        f"(run `tmscal calibrate` for the old engine first)")

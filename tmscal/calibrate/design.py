@@ -11,7 +11,7 @@ import numpy as np
 
 from tmscal.calibrate.feedback import FeedbackDesign, LQGWeights, PILag, design_feedback, fit_pi_lag, response
 from tmscal.calibrate.feedforward import Candidate, SVMFeedforward, select_feedforward
-from tmscal.calibrate.fitness import CLASS_BETWEEN, CLASS_NAMES, CLASS_OFF, CLASS_ON, FitnessGrid, fitness_grid
+from tmscal.calibrate.fitness import CLASS_NAMES, FitnessGrid, fitness_grid
 from tmscal.calibrate.recipe import CalibrateRecipe
 from tmscal.calibrate.setup import LoopSetup, role_values, sample_conditions
 from tmscal.calibrate.tables import LookupTable

@@ -12,11 +12,12 @@ and logger resolution; the provenance keeps the true coefficients.
 from __future__ import annotations
 
 import shlex
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from tmscal.calibrate.calibration import Calibration
+from tmscal.calibrate.calibration import Calibration, find_calibration
 from tmscal.calibrate.trim import DirectChannel, Trim, state_guess
 from tmscal.closedloop import Cycle, run_closed_loop
 from tmscal.data.dataset import Dataset
@@ -53,10 +54,15 @@ def excitation(seed: int, duration_s: int = DURATION_S, load_hold_s: int = LOAD_
 
 def make_engine_change(calibration: str, factor: float = 1.3, seed: int = 0, noise: float = 1.0, *,
                        name: str = "dyno-engine-change", duration_s: int = DURATION_S, store=None) -> Dataset:
-    """Simulate the changed engine under ``calibration`` (a calibration artifact) into a dataset."""
+    """Simulate the changed engine under ``calibration`` into a dataset.
+
+    ``calibration`` is what ``calibrate --baseline`` takes: an engine's name (its newest
+    calibration in the engine store), a ``calibration.json``, a run directory, or a calibrate
+    recipe's stem (its latest run under ``reports/``)."""
     if not factor > 0:
         raise ConfigError(f"--engine-change must be > 0, got {factor}")
-    cal = Calibration.load(calibration)
+    cal_file = find_calibration(calibration, Path("reports"), store)
+    cal = Calibration.load(cal_file)
     model = cal.design_model(store=store)
     params = changed_params(factor)
     plant = D.dyno_model(params)
@@ -82,7 +88,8 @@ def make_engine_change(calibration: str, factor: float = 1.3, seed: int = 0, noi
     units = D.param_units()
     provenance = {
         "plant": "dyno", "engine_change": float(factor), "seed": int(seed), "noise": float(noise),
-        "calibration": str(calibration), "heat_coefficients_scaled": list(HEAT_COEFFICIENTS),
+        "calibration": str(calibration), "calibration_file": str(cal_file),
+        "calibration_design_model": cal.model.get("ref", {}), "heat_coefficients_scaled": list(HEAT_COEFFICIENTS),
         "command_line": shlex.join(["tmscal", "datasets", "make", "dyno", "--engine-change", f"{factor:g}", "--calibration",
                                     str(calibration), "--seed", str(seed), "--dataset", name]),
         "excitation": {"speeds_rpm": list(SPEEDS), "load_range_Nm": list(LOAD_RANGE), "load_hold_s": LOAD_HOLD_S,

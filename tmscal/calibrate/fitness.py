@@ -36,6 +36,7 @@ import numpy as np
 from tmscal.calibrate.trim import SplitChannel, Trim, state_guess
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached
+from tmscal.models.compiled import jit_options
 from tmscal.models.linearise import linearise
 from tmscal.models.protocol import Model, casadi_name
 from tmscal.models.simulate import choose_substeps, step_function
@@ -301,7 +302,7 @@ def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: 
         one = ca.Function("one", [X, U, D, P], [step(X, U, D, Pm), out(X, U, D, Pm)])
         acc = one.mapaccum("acc", n_steps + 1, [0], [0])
         _, Y = acc(X, ca.repmat(U, 1, n_steps + 1), ca.repmat(D, 1, n_steps + 1), ca.repmat(P, 1, n_steps + 1))
-        opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}} if jit else {}
+        opts = jit_options(["-O2"]) if jit else {}
         return ca.Function(casadi_name(model.name, "responses"), [X, U, D, P], [Y], opts)
 
     return cached(("responses", float(dt), int(substeps), int(n_steps), int(m), bool(jit)), model, build)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tmscal.calibrate.calibration import Calibration, LoopCalibrationData
+from tmscal.calibrate.calibration import Calibration, LoopCalibrationData, find_calibration
 from tmscal.calibrate.design import design_loop_feedback
 from tmscal.calibrate.proof import LoopRun, ProofCase, build_cycle, run_matrix, start_state
 from tmscal.calibrate.recalibrate import EngineBlock, HeatRejectionFit, identify_heat_rejection
@@ -31,7 +31,7 @@ from tmscal.calibrate.setup import loop_setups
 from tmscal.calibrate.trim import state_guess
 from tmscal.data import store as data_store
 from tmscal.document import Document, LineFigure, Panel, Series, Table
-from tmscal.errors import ConfigError, NotFoundError
+from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model
 from tmscal.plants.registry import plant_model
 
@@ -50,26 +50,6 @@ class RecalibrationRun:
     fig14: dict = field(default_factory=dict)
     wall_s: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
-
-
-def find_calibration(baseline: str, out_root, store=None) -> Path:
-    """The old calibration: an engine's newest (engine store), a ``calibration.json``, a run
-    directory, or a recipe stem's latest run."""
-    from tmscal import engines
-
-    try:
-        if engines.locate(baseline, store) is not None:
-            return engines.latest(baseline, "calibration", store).file
-    except ConfigError:  # not an engine name at all: a path
-        pass
-    p = Path(baseline)
-    candidates = [p] if p.suffix == ".json" else [p / "artifacts" / "calibration.json", p / "calibration.json",
-                                                    Path(out_root) / baseline / "latest" / "artifacts" / "calibration.json"]
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise NotFoundError(f"baseline calibration {baseline!r}: none of {[str(c) for c in candidates]} exists "
-                        f"(run `tmscal calibrate` for the old engine first)")
 
 
 def _cases(recipe: CalibrateRecipe, ds, model: Model) -> list[dict]:
@@ -113,11 +93,12 @@ def recalibrate_run(recipe: CalibrateRecipe, ctx) -> RecalibrationRun:
     if recipe.svm.features != "heat_flow":
         raise ConfigError("recalibration needs the engine-independent feedforward: svm.features = 'heat_flow'")
     logs = rc.dataset or recipe.dataset
-    if not logs or not rc.baseline:
+    baseline = rc.baseline or rc.run
+    if not logs or not baseline:
         raise ConfigError("--engine new needs --dataset LOGS (the new engine's closed-loop logs) and --baseline OLD")
     wall = {}
     t0 = time.perf_counter()
-    old = Calibration.load(find_calibration(rc.baseline, ctx.out_root, ctx.store))
+    old = Calibration.load(find_calibration(baseline, ctx.out_root, ctx.store))
     old_model = old.design_model(out_root=ctx.out_root, store=ctx.store)
     ds = data_store.load(logs, ctx.store)
     a = recipe.analysis
@@ -278,7 +259,7 @@ def document(run: RecalibrationRun, m: dict) -> Document:
     r = run.recipe
     f = run.fit
     doc = Document(f"{r.name}: recalibration for a new engine from {run.dataset['name']} (§VI)")
-    text = [f"Old calibration: {r.recalibration.baseline}; logs: {run.dataset['name']} ({f.duration_s:g} s, {f.n_samples} samples "
+    text = [f"Old calibration: {r.recalibration.baseline or r.recalibration.run}; logs: {run.dataset['name']} ({f.duration_s:g} s, {f.n_samples} samples "
             f"per outlet after the burn-in and the settling after speed changes). The feedforward maps are the old ones "
             "(functions of heat rejection and flow); their heat feature now uses the identified coefficients, and the feedback "
             "is redesigned on the model with them.",
@@ -335,8 +316,10 @@ def register(run: RecalibrationRun, m: dict, ctx) -> dict | None:
     from tmscal import engines
     from tmscal.models.artifacts import save_model
 
+    if not run.recipe.recalibration.store_engine:
+        return None
     ref = run.old.model.get("ref", {})
-    path = ref.get("artifact")
+    path = ref.get("artifact") or run.old.model.get("artifact")
     if not path:
         run.notes.append("the old design model is not an artifact (a plant's equations): the new engine is not registered")
         return None
@@ -344,7 +327,7 @@ def register(run: RecalibrationRun, m: dict, ctx) -> dict | None:
     kind, build = doc["payload"]["kind"], doc["payload"].get("build", {})
     name = run.new.engine
     source = {"command": "calibrate", "recalibration": True, "recipe": run.recipe.name, "dataset": run.dataset,
-              "baseline": run.recipe.recalibration.baseline}
+              "baseline": run.recipe.recalibration.baseline or run.recipe.recalibration.run}
     model_entry = engines.add(name, "model", lambda stem: save_model(stem.with_suffix(".json"), run.new_model, kind, build),
                               {"source": source, "heat_rejection": m["a_identified"]}, ctx.store)
     run.new.model = {**run.new.model, "ref": {**ref, "artifact": str(model_entry.file)}, "params": {}}

@@ -136,8 +136,17 @@ def _run_item(item) -> LoopRun:
     recipe, plant, model, controller, case, noise, seed = item
     res = run_closed_loop(plant, controller, case.cycle, case.x0, case.u0, model=model, noise_std=noise, seed=seed)
     idx = [plant.output_names.index(lp.output) for lp in recipe.loops]
-    y_true = np.array([plant.output(x, u, d)[idx] for x, u, d in zip(res.x, res.u, res.d)]) if len(res.t) else np.zeros((0, len(idx)))
+    y_true = true_outputs(plant, res)[:, idx]
     return LoopRun(case.id, controller.name, res, y_true, loop_metrics(recipe, plant, res, y_true))
+
+
+def true_outputs(plant: Model, res: ClosedLoopResult) -> np.ndarray:
+    """The plant's noise-free outputs along a run, shape (n, n_y), in one call of its mapped ``h``."""
+    n = len(res.t)
+    if n == 0:
+        return np.zeros((0, plant.ny))
+    Y = plant.h.map(n)(res.x.T, res.u.T, res.d.T, np.tile(plant.p[:, None], (1, n)))
+    return np.asarray(Y).T
 
 
 def noise_vector(recipe: CalibrateRecipe, plant: Model) -> np.ndarray:

@@ -58,6 +58,42 @@ class EngineBlock:
     jac_x: ca.Function
     jac_a: ca.Function
 
+    def _runner(self, dt: float, sub: int, n: int) -> ca.Function:
+        """``(z0, T_in[n_l, n], T_in_next[n_l, n], D[n_d, n], p) -> Z[n_z, n]``: ``n`` samples of the
+        block and its sensitivities (``z = [x; vec(S)]``, ``S`` column-major), RK4 with ``sub``
+        sub-steps, the inlet temperatures linear between samples, speed and load held."""
+        key = (float(dt), int(sub), int(n))
+        cache = self.__dict__.setdefault("_runners", {})
+        if key in cache:
+            return cache[key]
+        nE, nc = len(self.states), len(self.coefficients) + len(self.states)
+        nl = self.f.size1_in(1)
+        z, ti0, ti1 = ca.SX.sym("z", nE * (1 + nc)), ca.SX.sym("ti0", nl), ca.SX.sym("ti1", nl)
+        d, p = ca.SX.sym("d", self.f.size1_in(2)), ca.SX.sym("p", self.f.size1_in(3))
+
+        def rhs(zz, frac):
+            x, S = zz[:nE], ca.reshape(zz[nE:], nE, nc)
+            ti = ti0 + frac * (ti1 - ti0)
+            A, B = self.jac_x(x, ti, d, p), self.jac_a(x, ti, d, p)
+            dS = ca.mtimes(A, S) + ca.horzcat(B, ca.SX.zeros(nE, nE))
+            return ca.vertcat(self.f(x, ti, d, p), ca.reshape(dS, -1, 1))
+
+        h = dt / sub
+        zz = z
+        for j in range(sub):
+            a, b, c = j / sub, (j + 0.5) / sub, (j + 1) / sub
+            k1 = rhs(zz, a)
+            k2 = rhs(zz + h / 2 * k1, b)
+            k3 = rhs(zz + h / 2 * k2, b)
+            k4 = rhs(zz + h * k3, c)
+            zz = zz + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        step = ca.Function("engine_block_step", [z, ti0, ti1, d, p], [zz])
+        z0 = ca.MX.sym("z0", z.numel())
+        T0, T1, Dm, P = ca.MX.sym("T0", nl, n), ca.MX.sym("T1", nl, n), ca.MX.sym("D", d.numel(), n), ca.MX.sym("P", p.numel())
+        acc = step.mapaccum("acc", n)
+        cache[key] = ca.Function("engine_block_run", [z0, T0, T1, Dm, P], [acc(z0, T0, T1, Dm, ca.repmat(P, 1, n))])
+        return cache[key]
+
     @classmethod
     def of(cls, model: Model, states, outputs, inlet_states, coefficients) -> "EngineBlock":
         names = model.state_names
@@ -113,26 +149,13 @@ class EngineBlock:
         for k in np.linspace(0, n - 1, min(n, 20)).astype(int):
             lam.append(np.linalg.eigvals(np.asarray(self.jac_x(x, T_in[k], D[k], p))))
         sub = choose_substeps(np.concatenate(lam), dt)
-        h = dt / sub
-
-        def rhs(xx, ss, k, frac):
-            # inlet temperatures are measured states of the loops: linear between samples;
-            # speed and load are set by the dyno: held
-            Ti = T_in[k] + frac * (T_in[min(k + 1, n - 1)] - T_in[k])
-            A = np.asarray(self.jac_x(xx, Ti, D[k], p))
-            B = np.asarray(self.jac_a(xx, Ti, D[k], p))
-            return np.asarray(self.f(xx, Ti, D[k], p)).reshape(-1), A @ ss + np.c_[B, np.zeros((nE, nE))]
-
-        for k in range(n):
-            X[k], S[k] = x, s
-            for j in range(sub):
-                a, b = j / sub, (j + 0.5) / sub
-                k1x, k1s = rhs(x, s, k, a)
-                k2x, k2s = rhs(x + h / 2 * k1x, s + h / 2 * k1s, k, b)
-                k3x, k3s = rhs(x + h / 2 * k2x, s + h / 2 * k2s, k, b)
-                k4x, k4s = rhs(x + h * k3x, s + h * k3s, k, (j + 1) / sub)
-                x = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-                s = s + h / 6 * (k1s + 2 * k2s + 2 * k3s + k4s)
+        run = self._runner(dt, sub, n)
+        Tin = np.asarray(T_in, dtype=float)
+        Tin_next = np.vstack([Tin[1:], Tin[-1:]])
+        Z = np.asarray(run(np.r_[x, s.T.reshape(-1)], Tin.T, Tin_next.T, np.asarray(D, dtype=float).T, p))  # (n_z, n)
+        X[1:] = Z[:nE, :-1].T
+        S[1:] = Z[nE:, :-1].T.reshape(n - 1, na + nE, nE).transpose(0, 2, 1)
+        X[0], S[0] = x, s
         return X, S
 
 

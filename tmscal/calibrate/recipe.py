@@ -169,7 +169,10 @@ class RecalibrationRecipe(Section):
     dataset: str | None = Field(default=None, description="closed-loop logs of the new engine (default: the recipe's dataset)")
     baseline: str | None = Field(default=None, description="the old engine (engine store), or its calibration: a "
                                  "calibration.json, a run directory or a recipe stem (its latest run)")
+    run: str | None = Field(default=None, description="the baseline as a calibrate recipe's stem (its latest run): "
+                            "quickstart runs that recipe first")
     name: str | None = Field(default=None, description="the new engine's name (default: the dataset's)")
+    store_engine: bool = Field(default=True, description="register the new engine (model and calibration) in the engine store")
     inlets: dict[str, str] = Field(default_factory=dict, description="loop name -> logged engine inlet temperature")
     burn_in_s: float = Field(default=60.0, ge=0)
     settle_after_speed_s: float = Field(default=20.0, ge=0)

@@ -35,6 +35,7 @@ import numpy as np
 from tmscal.control.objective import Objective
 from tmscal.control.predictive import Mode, PredictiveController
 from tmscal.errors import ConfigError
+from tmscal.models.compiled import jit_options
 from tmscal.models.simulate import choose_substeps, eigenvalues
 from tmscal.results import IPOPT_SUCCESS, SolveResult
 
@@ -297,7 +298,7 @@ class _Transcription:
         nlp = {"x": w, "p": P, "f": J * self.J_scale, "g": ca.vertcat(*g)}
         opts = {"print_time": False, "ipopt": dict(ctrl.ipopt_options_)}
         if ctrl.jit_:
-            opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"], "verbose": False})
+            opts.update(jit_options(["-O1"]))
         self._nlp = nlp
         self.solver = ca.nlpsol(f"nmpc_{mode.name}", "ipopt", nlp, opts)
         cold = {**opts, "ipopt": {**opts["ipopt"], "mu_init": 0.1, "mu_strategy": "adaptive", "warm_start_init_point": "no"}}
@@ -377,6 +378,6 @@ class _Transcription:
             ctrl = self.ctrl
             opts = {"print_time": False, "ipopt": {**ctrl.ipopt_options_, "max_iter": ctrl.rti_iterations}}
             if ctrl.jit_:
-                opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"], "verbose": False})
+                opts.update(jit_options(["-O1"]))
             self._rti = ca.nlpsol(f"nmpc_{self.mode.name}_rti", "ipopt", self._nlp, opts)
         return self._rti

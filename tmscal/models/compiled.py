@@ -44,6 +44,16 @@ def compiler() -> str | None:
     return None
 
 
+def jit_options(flags=DEFAULT_FLAGS) -> dict:
+    """Options of a :class:`casadi.Function` compiled at construction (``jit``) by the shell
+    compiler, with its C source and objects in ``<tmp>/tmscal-jit/``: CasADi writes them to the
+    working directory otherwise, and a process killed before it unloads them leaves them there."""
+    where = Path(tempfile.gettempdir()) / "tmscal-jit"
+    where.mkdir(parents=True, exist_ok=True)
+    return {"jit": True, "compiler": "shell",
+            "jit_options": {"flags": list(flags), "verbose": False, "directory": f"{where}{os.sep}"}}
+
+
 @dataclass
 class CompileReport:
     """What :func:`compile_functions` did: per function, ``"cached"`` or ``"compiled"``, and the time."""

@@ -32,6 +32,7 @@ import numpy as np
 
 from tmscal.errors import ConfigError
 from tmscal.models.casadi_tools import cached, symbols
+from tmscal.models.compiled import jit_options
 from tmscal.models.linearise import linearise
 from tmscal.models.protocol import Model, casadi_name
 from tmscal.results import SolveResult
@@ -173,7 +174,7 @@ def _fn_options(x, jit: bool) -> dict:
     """Common-subexpression elimination for SX; ``jit`` compiles with the C compiler."""
     opts = {"cse": True} if isinstance(x, ca.SX) else {}
     if jit:
-        opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O3"], "verbose": False})
+        opts.update(jit_options(["-O3"]))
     return opts
 
 

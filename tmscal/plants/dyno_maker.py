@@ -28,7 +28,8 @@ def make(opts: dict, ctx: MakeContext) -> MadeDataset:
 
 def _check(opts: dict) -> dict:
     if opts.get("engine_change") is not None and not opts.get("calibration"):
-        raise ConfigError("--engine-change needs --calibration (the old calibration's calibration.json)")
+        raise ConfigError("--engine-change needs --calibration (the old calibration: an engine name, a "
+                          "calibration.json, a run directory or a calibrate recipe's stem)")
     if opts.get("calibration") and opts.get("engine_change") is None:
         raise ConfigError("--calibration is for --engine-change only")
     return opts
@@ -52,8 +53,9 @@ MAKER = register_maker(DatasetMaker(
         MakerOption("engine_change", float, None, "Instead of the campaigns: 10 minutes of closed-loop logs of an engine whose "
                     "heat rejection (a1..a3) is scaled by F, under the old calibration (--calibration), with the speed and "
                     "load variation the recalibration's RLS needs (§VI; e.g. 1.3).", min=0.01),
-        MakerOption("calibration", str, None, "With --engine-change: the old calibration (a calibration.json of "
-                    "`tmscal calibrate`) whose controller runs the new engine."),
+        MakerOption("calibration", str, None, "With --engine-change: the old calibration whose controller runs the new "
+                    "engine: an engine's name (its newest calibration), a calibration.json of `tmscal calibrate`, a run "
+                    "directory, or a calibrate recipe's stem (its latest run under reports/)."),
     ),
     check=_check,
     make=make,

@@ -1,0 +1,149 @@
+"""Pieces of tmscal calibrate: features, the calibration artifact, proof cycles, the engine block
+and the recalibration's RLS on the dyno model, recipe errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tests._loops import two_lag_loop
+from tmscal.calibrate.calibration import Calibration, LoopCalibrationData
+from tmscal.calibrate.feedback import PILag
+from tmscal.calibrate.feedforward import FeatureMap, SVMFeedforward
+from tmscal.calibrate.proof import build_cycle, schedule
+from tmscal.calibrate.recipe import CalibrateRecipe
+from tmscal.calibrate.setup import feature_map
+from tmscal.closedloop import Cycle, run_closed_loop
+from tmscal.errors import ConfigError
+from tmscal.plants import dyno as D
+
+LOOP = {"name": "coolant", "output": "T_eng_out_c", "valve": "gamma_c", "heater": "Q_ht_c", "water_flow": "W_cw_c",
+        "flow": "W_c", "setpoint": 90.0, "setpoint_range": [80.0, 100.0],
+        "heat": {"a0": "a0_1", "a1": "a1_1", "a2": "a2_1", "a3": "a3_1"}, "flow_per_speed": "k_W_c"}
+
+
+def recipe(**extra):
+    return CalibrateRecipe.model_validate({"kind": "fitness-svm", "model": {"plant": "dyno_greybox"}, "loops": [LOOP], **extra})
+
+
+def test_heat_flow_features_are_the_engine_law():
+    m = D.greybox_model()
+    fm = feature_map(m, recipe(svm={"features": "heat_flow"}), recipe().loops[0])
+    p = D.nominal_params(D.Effects.none())
+    d = np.array([3000.0, 100.0, 18.0, 0.7, 1.1])
+    q = p["a0_1"] + p["a1_1"] * 3000 + p["a2_1"] * 100 + p["a3_1"] * 3000 * 100
+    np.testing.assert_allclose(fm(d, 95.0)[0], [q, p["k_W_c"] * 3000, 0.7, 95.0 - 18.0], rtol=1e-12)
+    assert fm.names == ["heat", "flow", "W_cw_c", "setpoint_margin"]
+    again = FeatureMap.from_dict(json.loads(json.dumps(fm.to_dict())))
+    np.testing.assert_array_equal(again(d, 95.0), fm(d, 95.0))
+
+
+def test_recipe_errors_name_what_is_wrong():
+    with pytest.raises(ValueError, match="speed"):
+        recipe(conditions={"ranges": {"load": [0, 1]}})
+    with pytest.raises(ValueError, match="rpm"):
+        recipe(fitness={"steps": {"rpm": 1.0}})
+    with pytest.raises(ValueError, match="design model"):
+        CalibrateRecipe.model_validate({"kind": "fitness-svm", "loops": [LOOP]})
+    from tmscal.calibrate.setup import loop_setups
+
+    bad = recipe(loops=[{**LOOP, "valve": "gamma_x"}])
+    with pytest.raises(ConfigError, match="gamma_x"):
+        loop_setups(D.greybox_model(), bad)
+
+
+def test_proof_cycle_schedules_and_cumulative_steps():
+    r = recipe(proof={"duration": 100.0, "settle_s": 20.0, "setpoints": {"coolant": [[0, 90.0], [30, 100.0]]},
+                      "steps": [{"t": 40, "change": {"load": 10.0}}, {"t": 60, "change": {"load": 5.0, "water_flow": 0.1}}],
+                      "conditions": [{"id": "c", "speed": 2000.0, "load": 50.0, "water_temperature": 20.0, "water_flow": 1.0}]})
+    plant = D.dyno_model()
+    cyc = build_cycle(r, plant, r.proof.conditions[0])
+    t = cyc.t
+    names = plant.disturbance_names
+    assert t[0] == 0 and t[-1] == 120.0
+    np.testing.assert_array_equal(cyc.r[:, 0][[0, 49, 50, 120]], [90.0, 90.0, 100.0, 100.0])  # times after settling
+    L = cyc.d[:, names.index("L")]
+    np.testing.assert_array_equal(L[[59, 60, 79, 80]], [50.0, 60.0, 60.0, 65.0])
+    assert cyc.d[80, names.index("W_cw_c")] == pytest.approx(1.1)
+    np.testing.assert_array_equal(schedule([(10, 2.0), (0, 1.0)], np.array([0.0, 9.9, 10.0])), [1.0, 1.0, 2.0])
+
+
+def _calibration():
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(0, 30, 200), rng.uniform(40, 80, 200)]
+    # heater on when the setpoint is high for the disturbance: S1, off when low: S0, between: S2
+    score = X[:, 1] - 1.2 * X[:, 0]
+    classes = np.where(score > 45, 1, np.where(score < 35, 0, 2))
+    ff = SVMFeedforward.fit(X, classes, ["w", "setpoint"], (0.0, 4.0), C=100.0, sigma=1.5)
+    fm = FeatureMap.of(["w"], ["w", "setpoint"])
+    lp = LoopCalibrationData("loop", "y", "valve", "heater", 0, (0.05, 0.95), (0.0, 4.0), fm, ff,
+                             PILag(0.05, 0.004, 2.0, 8.0), 0.06, 0.005)
+    return Calibration([lp], {"ref": {"plant": "thermal_mass"}})
+
+
+def test_calibration_round_trips_to_identical_control(tmp_path):
+    cal = _calibration()
+    path = cal.save(tmp_path / "calibration.json")
+    again = Calibration.load(path)
+    m = two_lag_loop()
+    t = np.arange(400.0)
+    cyc = Cycle("c", t, np.where(t < 200, 8.0, 25.0)[:, None], np.where(t < 100, 55.0, 62.0)[:, None], ["y"])
+    runs = []
+    for c in (cal, again):
+        new, base = c.controllers([0.0, 0.0])
+        runs.append([run_closed_loop(m, ctrl, cyc, [20.0, 30.0], [0.5, 1.0], noise_std=[0.1], seed=3) for ctrl in (new, base)])
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a.u, b.u)
+        assert a.status == "ok"
+    assert runs[0][0].u[150, 1] == 4.0 and runs[0][0].u[-1, 1] == 0.0  # the stored law: S1, then S0 after the step in w
+
+
+def test_engine_block_and_rls_recover_the_heat_rejection_of_the_model():
+    """Logs of the grey-box model itself (noise-free, at fixed speeds with load steps): the RLS on
+    its engine block recovers the scaled coefficients to the integration error."""
+    from tmscal.calibrate.recalibrate import EngineBlock, identify_heat_rejection
+    from tmscal.models.simulate import simulate
+
+    coef = ["a1_1", "a2_1", "a3_1", "a1_2", "a2_2", "a3_2"]
+    base = D.nominal_params(D.Effects.none())
+    true = {**base, **{k: base[k] * 1.3 for k in coef}}
+    plant, model = D.greybox_model(true), D.greybox_model()
+    rng = np.random.default_rng(1)
+    n = 480
+    t = np.arange(float(n))
+    N = np.repeat([1800.0, 3000.0, 4200.0, 2400.0], n // 4)
+    L = np.repeat(rng.uniform(30, 150, n // 15), 15)
+    d = np.c_[N, L, np.full(n, 20.0), np.full(n, 1.2), np.full(n, 1.2)]
+    u = np.tile([0.55, 0.6, 2.0, 1.0], (n, 1))
+    y = simulate(plant, t, D.steady_state(plant, u[0], d[0]), u, d, substeps=plant.meta["substeps"]).y  # stable at every speed
+    on = plant.output_names
+    block = EngineBlock.of(model, ["T_eng_out_c", "T_eng_out_o", "T_eng1", "T_eng2"], ["T_eng_out_c", "T_eng_out_o"],
+                           [["T_hex_c", "T_ht_c"], ["T_hex_o", "T_ht_o"]], coef)
+    # the block reproduces the full model's engine rows
+    x = D.steady_state(plant, u[0], d[0])
+    iE = [plant.state_names.index(s) for s in block.states]
+    Tin = y[0, [on.index("T_eng_in_c"), on.index("T_eng_in_o")]]
+    np.testing.assert_allclose(np.asarray(block.f(x[iE], Tin, d[0], plant.p)).ravel(), plant.rhs(x, u[0], d[0])[iE], atol=1e-12)
+    case = {"t": t, "T_in": y[:, [on.index("T_eng_in_c"), on.index("T_eng_in_o")]],
+            "T_out": y[:, [on.index("T_eng_out_c"), on.index("T_eng_out_o")]], "d": d}
+    fit = identify_heat_rejection(block, [case], speed_index=0, burn_in_s=0.0, sensor_lags=(0.0, 3.0))
+    assert fit.sensor_lag == 0.0
+    np.testing.assert_allclose(fit.identified, [true[k] for k in coef], rtol=0.03)
+
+
+def test_jit_builds_outside_the_working_directory(tmp_path, monkeypatch):
+    """CasADi's jit writes its C source and objects to the working directory unless told; tmscal's
+    compiled responses build in <tmp>/tmscal-jit and leave nothing behind in the user's folder."""
+    import shutil
+
+    from tmscal.calibrate.fitness import _response_function
+    from tmscal.models.compiled import compiler
+
+    if compiler() is None or shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.chdir(tmp_path)
+    m = two_lag_loop()
+    fn = _response_function(m, 1.0, 1, 3, 2, jit=True)
+    Y = np.asarray(fn(np.zeros((m.nx, 2)), np.ones((m.nu, 2)), np.zeros((m.nd, 2)), m.p))
+    assert Y.shape == (m.ny, 8) and np.all(np.isfinite(Y))
+    assert list(tmp_path.iterdir()) == []
