@@ -12,8 +12,8 @@ import pytest
 from tmscal.cli.main import run
 from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.terms import library, polynomial
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.terms import library, polynomial
 from tmscal.models.simulate import simulate
 from tmscal.plants.thermal_mass import NOMINAL, thermal_mass_model
 

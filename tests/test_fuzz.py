@@ -338,8 +338,8 @@ def mutate(doc, draw):
 
 @pytest.fixture(scope="module")
 def sindy_artifact():
-    from tmscal.identify.sindy_model import SindyModel
-    from tmscal.identify.terms import library, polynomial
+    from tmscal.identify.sindy.model import SindyModel
+    from tmscal.identify.sindy.terms import library, polynomial
     from tmscal.models.protocol import Signal
 
     lib = library(["x", "u"], polynomial(["x", "u"], 2))
@@ -352,7 +352,7 @@ def sindy_artifact():
 
 @fuzzed(data=st.data(), generic=st.booleans())
 def test_tampered_model_artifacts_load_or_are_refused(sindy_artifact, data, generic):
-    from tmscal.identify.sindy_model import SindyModel
+    from tmscal.identify.sindy.model import SindyModel
     from tmscal.models.artifacts import load_model
 
     source = sindy_artifact[1 if generic else 0]

@@ -13,8 +13,8 @@ import pytest
 from tmscal.cli.main import run
 from tmscal.data import store
 from tmscal.errors import ArtifactError
-from tmscal.identify.sindy_model import SindyModel
-from tmscal.identify.terms import library, polynomial
+from tmscal.identify.sindy.model import SindyModel
+from tmscal.identify.sindy.terms import library, polynomial
 from tmscal.models.protocol import Signal
 from tmscal.paths import repo_root, shipped_datasets
 

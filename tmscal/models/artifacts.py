@@ -369,12 +369,12 @@ class ModelRecord:
 
 _MODEL_KINDS: dict[str, Callable[[ModelRecord], Model]] = {}
 
-MODEL_KINDS = {"sindy": "tmscal.identify.sindy_model:model_from_record", "linear": "tmscal.models.linear:model_from_record",
+MODEL_KINDS = {"sindy": "tmscal.identify.sindy.model:model_from_record", "linear": "tmscal.models.linear:model_from_record",
                "dyno": "tmscal.plants.dyno:model_from_record"}
 """Builders of the shipped model kinds, ``kind -> "module:function"``, imported on first use, so
 :func:`load_model` rebuilds any of them in a fresh process without a prior import."""
 
-MODEL_SCHEMAS = {"tmscal.sindy-model": "tmscal.identify.sindy_model:model_from_artifact"}
+MODEL_SCHEMAS = {"tmscal.sindy-model": "tmscal.identify.sindy.model:model_from_artifact"}
 """Artifacts that store a model's equations in their own schema, ``schema -> "module:function"``;
 the function takes ``(path, *, commands)`` and returns the :class:`Model`."""
 
