@@ -45,7 +45,8 @@ def headline(doc: Document, description: tuple, test: E.SetErrors, units: dict, 
 def ladder(doc: Document, rows: list, states: list, units: dict) -> None:
     """The ladder of structures: each rung's overrides, status, size and validation errors."""
     s = doc.section("Ladder of structures", "Each structure is this recipe with the overrides shown, fitted and selected "
-                    "on validation; the one of least validation score (no divergence first) is fitted again and tested.")
+                    "on validation; of those with the fewest divergences, the smallest within 5 % of the least validation "
+                    "score (▶) is fitted again and tested.")
     out = []
     for r in rows:
         vr = r.get("validation_sim_rmse", {})

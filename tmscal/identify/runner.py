@@ -10,9 +10,10 @@ runner does the rest, the way a grid search wraps any estimator:
 1. load the dataset, resolve the channel roles, cut the split, read the data's scales
    (:class:`Data`, once for every rung and variant);
 2. the ``[[ladder]]``: each rung (a variant of the recipe) through ``select``; the candidate of
-   least :attr:`Candidate.key` (divergences first, then the validation score, then the size)
-   wins; rungs a kind rejects as not applicable (a :class:`~tmscal.errors.ConfigError`) are
-   listed, rungs that fail are warnings;
+   fewest divergences wins, the smallest of those within :data:`LADDER_TOLERANCE` of the best
+   validation score (:attr:`Candidate.key`: divergences, score, size); rungs a kind rejects as
+   not applicable (a :class:`~tmscal.errors.ConfigError`) are listed, rungs that fail are
+   warnings;
 3. ``finish`` the winner; the divergence warnings of validation and test; the simple baselines;
 4. the ``[evaluate]`` datasets: the final models free-run on every case of each;
 5. the ``[[compare]]`` variants: each the whole recipe again with its overrides (through 1-4),
@@ -202,10 +203,26 @@ def _ladder(kind, recipe, data, executor, progress):
         fitted.append((len(rows) - 1, cand))
     if not fitted:
         raise ConfigError("no [[ladder]] rung could be fitted: " + "; ".join(f"{r['name']}: {r['message']}" for r in rows))
-    i_best, best = min(fitted, key=lambda item: item[1].key)
+    i_best, best = _parsimonious(fitted)
     for i, r in enumerate(rows):
         r["selected"] = i == i_best
     return best, rows, warnings
+
+
+LADDER_TOLERANCE = 0.05
+"""Rungs whose validation score is within this fraction of the best (with as few divergences)
+count as equally good, and the smallest of them wins: a difference that small between
+structures on one validation set is selection noise, and the simpler structure extrapolates
+more safely."""
+
+
+def _parsimonious(fitted: list) -> tuple:
+    """The ``(index, candidate)`` of least divergences, then the fewest terms among those whose
+    score is within :data:`LADDER_TOLERANCE` of the best, then the least score."""
+    i_best, best = min(fitted, key=lambda item: item[1].key)
+    n_div, score = best.key[0], best.key[1]
+    near = [(i, c) for i, c in fitted if c.key[0] == n_div and c.key[1] <= score * (1 + LADDER_TOLERANCE)]
+    return min(near, key=lambda item: (item[1].key[2], item[1].key[1]))
 
 
 def _divergence_warnings(res: Identified) -> list[IdentifyWarning]:
