@@ -42,6 +42,8 @@ from tmscal.plants import fluids
 from tmscal.progress import of
 
 FIXED = ("C_c", "C_o", "C_w")
+OUTLET_RANGE = (-30.0, 250.0)
+"""degC: a free run whose simulated measured temperatures leave this range has diverged."""
 """Parameters never fitted: the fluids' specific heats."""
 
 
@@ -394,12 +396,17 @@ def _validate(model: Model, fr, name: str) -> ValidationRun:
     u, d = _measured_inputs(fr)
     t = _col(fr, "t")
     x0 = initial_state(D.params_of(model), fr)
-    res = simulate(model, t, x0, u, d, method="rk4", substeps=D.SUBSTEPS)
+    # a free run diverges when what is measured leaves its physical range, not when a state the rig
+    # does not measure (a heater coil at a trickle of flow) passes the model's nominal bound
+    res = simulate(model, t, x0, u, d, method="rk4", substeps=D.SUBSTEPS, check_bounds=False)
     n = res.y.shape[0]
     meas = {k: _col(fr, k)[:n] for k in D.TEMPERATURES}
     sim = {k: res.y[:, model.output_names.index(k)] for k in D.TEMPERATURES}
-    rmse = {k: float(M.rmse(meas[k], sim[k])) if res.success else float("nan") for k in D.TEMPERATURES}
-    return ValidationRun(name, t[:n], meas, sim, rmse, res.status)
+    lo, hi = OUTLET_RANGE
+    bad = [k for k in D.TEMPERATURES if not np.all(np.isfinite(sim[k]) & (sim[k] > lo) & (sim[k] < hi))]
+    status = res.status if res.status != "ok" else ("diverged" if bad else "ok")
+    rmse = {k: float(M.rmse(meas[k], sim[k])) if status == "ok" else float("nan") for k in D.TEMPERATURES}
+    return ValidationRun(name, t[:n], meas, sim, rmse, status)
 
 
 # --- joint refinement -----------------------------------------------------------------------------
