@@ -6,6 +6,7 @@ import pytest
 from tests._loops import B, C, K, two_lag_loop
 from tmscal.calibrate.feedback import LQGWeights, PILag, design_feedback
 from tmscal.closedloop import Cycle, run_closed_loop
+from tmscal.control.base import LoopSignals, Observation
 from tmscal.control.pilag import FeedforwardPILag, LoopDesign
 from tmscal.control.split_range import SplitRangeLoop, SplitRangePI
 from tmscal.models.linearise import linearise
@@ -56,11 +57,15 @@ def test_split_range_baseline_by_hand_and_closed_loop():
     m = two_lag_loop()
     lp = SplitRangeLoop("y", "valve", "heater", 0, kp=0.1, ki=0.01, valve_limits=(0.05, 0.95), heater_limits=(0.0, 4.0))
     ctrl = SplitRangePI([lp])
-    ctrl.reset(m, 1.0, np.array([0.95, 0.0]))  # bumpless start: integral 0
-    u = ctrl.step(0.0, np.array([58.0]), np.array([10.0]), np.array([60.0])).u  # e = 2: u = 0.2 -> heating
+    ctrl.reset(m, 1.0, np.array([0.95, 0.0]), LoopSignals.of_plant(m, ["y"]))  # bumpless start: integral 0
+
+    def obs(k, y):
+        return Observation(k, float(k), np.array([y]), np.array([10.0]), np.array([60.0]), np.array([[10.0]]), np.array([[60.0]]))
+
+    u = ctrl.step(obs(0, 58.0)).u  # e = 2: u = 0.2 -> heating
     np.testing.assert_allclose(u, [0.95, 0.8])
-    ctrl.applied(u)
-    u = ctrl.step(1.0, np.array([66.0]), np.array([10.0]), np.array([60.0])).u  # I = 0.02; u = -0.6 + 0.02
+    ctrl.applied(u, obs(0, 58.0))
+    u = ctrl.step(obs(1, 66.0)).u  # I = 0.02; u = -0.6 + 0.02
     np.testing.assert_allclose(u, [0.95 - 0.58 * 0.9, 0.0])
     sp = np.full(1500, 60.0)
     res = run_closed_loop(m, SplitRangePI([lp]), _cycle(sp, np.full(1500, 10.0)), [20.0, 20.0], [0.95, 0.0])
