@@ -125,3 +125,20 @@ def test_casadi_function_gives_the_predictions():
     step[1, 0] = h
     fd = (np.asarray(f(Eq + step)) - np.asarray(f(Eq - step))).ravel() / (2 * h)
     np.testing.assert_allclose(J[:, 1], fd, rtol=1e-5, atol=1e-9)  # column-major: E[1, 0] is entry 1
+
+
+def test_loo_in_row_blocks_equals_one_block(monkeypatch):
+    from tmscal.identify.grnn import estimator
+
+    rng = np.random.default_rng(9)
+    Z = rng.normal(size=(50, 3))
+    Y = np.c_[np.sin(Z[:, 0]), Z[:, 1] * Z[:, 2]]
+    ls = np.log([0.6, 0.8, 1.1])
+    whole = LooProblem(Z, Y)(ls)
+    whole_pred = loo_predictions(Z, Y, np.exp(ls))
+    monkeypatch.setattr(estimator, "LOO_BLOCK", 7 * 50)  # blocks of 7 rows
+    blocks = LooProblem(Z, Y)(ls)
+    assert blocks[0] == pytest.approx(whole[0], rel=1e-12)
+    np.testing.assert_allclose(blocks[1], whole[1], rtol=1e-10)
+    monkeypatch.setattr(estimator, "CHUNK", 8)
+    np.testing.assert_allclose(loo_predictions(Z, Y, np.exp(ls)), whole_pred, rtol=1e-12)

@@ -33,6 +33,9 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 SELECT = ("none", "one", "per_dimension")
 CHUNK = 2048
 """Query rows evaluated at once (bounds the memory of a weight matrix to CHUNK × n_train)."""
+LOO_BLOCK = 4_000_000
+"""Kernel entries the LOO search holds at once (32 MB): one block for up to 2000 points, row
+blocks beyond, so the search's memory stays bounded for large datasets."""
 
 
 def _sq_dists(Za: np.ndarray, Zb: np.ndarray, k: int) -> np.ndarray:
@@ -48,11 +51,8 @@ def _exponent(Za: np.ndarray, Zb: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return A
 
 
-def _weights(A: np.ndarray, exclude_diagonal: bool = False) -> np.ndarray:
+def _weights(A: np.ndarray) -> np.ndarray:
     """Kernel weights ``exp(−A)`` with each row's largest scaled to 1 (the ratio is unchanged)."""
-    if exclude_diagonal:
-        A = A.copy()
-        np.fill_diagonal(A, np.inf)
     return np.exp(-(A - A.min(axis=1, keepdims=True)))
 
 
@@ -66,9 +66,16 @@ def nadaraya_watson(Zq: np.ndarray, Z: np.ndarray, Y: np.ndarray, sigma: np.ndar
 
 
 def loo_predictions(Z: np.ndarray, Y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Leave-one-out predictions, shape (n, o): point ``i`` predicted from the others (one kernel matrix)."""
-    W = _weights(_exponent(Z, Z, sigma), exclude_diagonal=True)
-    return (W @ Y) / W.sum(axis=1, keepdims=True)
+    """Leave-one-out predictions, shape (n, o): point ``i`` predicted from the others (one kernel matrix,
+    its diagonal removed; in blocks of rows)."""
+    n = Z.shape[0]
+    out = np.empty((n, Y.shape[1]))
+    for a in range(0, n, CHUNK):
+        A = _exponent(Z[a : a + CHUNK], Z, sigma)
+        A[np.arange(A.shape[0]), np.arange(a, a + A.shape[0])] = np.inf
+        W = _weights(A)
+        out[a : a + CHUNK] = (W @ Y) / W.sum(axis=1, keepdims=True)
+    return out
 
 
 class LooProblem:
@@ -106,28 +113,36 @@ class LooProblem:
         self.evaluations += 1
         Z, Z2, Y = self.Z, self.Z2, self.Y
         n, d = Z.shape
+        o = Y.shape[1]
         sigma = np.exp(np.broadcast_to(np.asarray(log_sigma, dtype=float), (d,)))
         c = 0.5 / sigma**2
         a = Z2 @ c
         one = np.ones((n, 1))
-        # A_ij = a_i + a_j − 2 Σ_k c_k z_ik z_jk as one product of augmented matrices
-        A = np.hstack([-2.0 * Z * c, a[:, None], one]) @ np.hstack([Z, one, a[:, None]]).T
-        A.flat[:: n + 1] = np.inf  # leave each point out of its own prediction
-        A -= A.min(axis=1, keepdims=True)
-        W = np.exp(-A, out=A)
-        s = W.sum(axis=1)
-        P = (W @ Y) / s[:, None]
-        R = (P - Y) / self.y_scale
-        o = Y.shape[1]
-        loss = float(np.mean(R**2))
-        # dL/dlog σ_k = 2/(n·o·σ_k²) Σ_ij G_ij D_ijk with D_ijk = (z_ik − z_jk)² and
-        # G_ij = W_ij Σ_o α_io (y_jo − P_io), α = R / (y_scale·s). The rows of G sum to zero, so
-        # Σ_ij G_ij D_ijk = Σ_j (Σ_i G_ij) z_jk² − 2 Σ_ij G_ij z_ik z_jk, and both sums come from
-        # H = Gᵀ·[1, Z] = Σ_o y_o ∘ Wᵀ(α_o·[1, Z]) − Wᵀ(β·[1, Z]) with β_i = Σ_o α_io P_io.
-        alpha = R / self.y_scale / s[:, None]
-        beta = np.sum(alpha * P, axis=1)
+        left, right = np.hstack([-2.0 * Z * c, a[:, None], one]), np.hstack([Z, one, a[:, None]])
         Z1 = np.hstack([one, Z])
-        V = W.T @ np.hstack([alpha[:, [j]] * Z1 for j in range(o)] + [beta[:, None] * Z1])
+        V = np.zeros((n, (o + 1) * (d + 1)))
+        sq = 0.0
+        rows = max(1, LOO_BLOCK // n)
+        for r0 in range(0, n, rows):  # blocks of rows bound the memory to LOO_BLOCK values
+            r1 = min(n, r0 + rows)
+            # A_ij = a_i + a_j − 2 Σ_k c_k z_ik z_jk as one product of augmented matrices
+            A = left[r0:r1] @ right.T
+            A[np.arange(r1 - r0), np.arange(r0, r1)] = np.inf  # leave each point out of its own prediction
+            A -= A.min(axis=1, keepdims=True)
+            W = np.exp(-A, out=A)
+            s = W.sum(axis=1)
+            P = (W @ Y) / s[:, None]
+            R = (P - Y[r0:r1]) / self.y_scale
+            sq += float(np.sum(R**2))
+            # dL/dlog σ_k = 2/(n·o·σ_k²) Σ_ij G_ij D_ijk with D_ijk = (z_ik − z_jk)² and
+            # G_ij = W_ij Σ_o α_io (y_jo − P_io), α = R / (y_scale·s). The rows of G sum to zero, so
+            # Σ_ij G_ij D_ijk = Σ_j (Σ_i G_ij) z_jk² − 2 Σ_ij G_ij z_ik z_jk, and both sums come from
+            # H = Gᵀ·[1, Z] = Σ_o y_o ∘ Wᵀ(α_o·[1, Z]) − Wᵀ(β·[1, Z]) with β_i = Σ_o α_io P_io.
+            alpha = R / self.y_scale / s[:, None]
+            beta = np.sum(alpha * P, axis=1)
+            Zb = Z1[r0:r1]
+            V += W.T @ np.hstack([alpha[:, [j]] * Zb for j in range(o)] + [beta[:, None] * Zb])
+        loss = sq / (n * o)
         H = -V[:, o * (d + 1):]
         for j in range(o):
             H += Y[:, [j]] * V[:, j * (d + 1):(j + 1) * (d + 1)]
