@@ -156,45 +156,52 @@ def loo_loss(log_sigma: np.ndarray, Z: np.ndarray, Y: np.ndarray, y_scale: np.nd
     return LooProblem(Z, Y, y_scale)(log_sigma, shared)
 
 
-def select_sigma(Z: np.ndarray, Y: np.ndarray, select: str, bounds=(1e-3, 1e3), max_iter: int = 200, tol: float = 1e-9):
+def select_sigma(Z: np.ndarray, Y: np.ndarray, select: str, bounds=(1e-3, 1e3), max_iter: int = 200, tol: float = 1e-9,
+                 start: np.ndarray | None = None):
     """The σ (shape (d,)) minimising the LOO error, and what the search did.
 
-    ``"one"``: a scan of 25 values of ``log σ`` over ``bounds``, then a bounded Brent search
+    ``"one"``: a scan of 19 values of ``log σ`` over ``bounds``, then a bounded Brent search
     around the best; ``"per_dimension"``: from that single σ, L-BFGS-B on ``log σ_k`` with the
-    analytic gradient, each within ``bounds``.
+    analytic gradient, each within ``bounds``. With ``start`` (σ per dimension, from a search
+    of related data such as the same points' shared kernel), L-BFGS-B starts there and the scan is
+    skipped.
 
     Returns
     -------
     sigma : ndarray, shape (d,)
     info : dict
-        ``loo_mse`` (scaled), ``loo_mse_one`` and ``sigma_one`` (the best single σ), ``n_evaluations``,
-        ``status`` (``"ok"`` or the optimiser's message), ``iterations``, and the coarse scan
-        ``scan_sigma`` / ``scan_loo_mse``.
+        ``loo_mse`` (scaled), ``loo_mse_one`` and ``sigma_one`` (the best single σ; None when
+        started from ``start``), ``loo_mse_start``, ``n_evaluations``, ``status`` (``"ok"`` or the
+        optimiser's message), ``iterations``, and the coarse scan ``scan_sigma`` / ``scan_loo_mse``.
     """
     d = Z.shape[1]
     problem = LooProblem(Z, Y)
     lo, hi = np.log(bounds[0]), np.log(bounds[1])
+    if start is not None and select == "per_dimension":
+        x0 = np.clip(np.log(np.broadcast_to(np.asarray(start, dtype=float), (d,))), lo, hi)
+        loss0 = problem(x0)[0]
+        info = {"loo_mse_one": None, "sigma_one": None, "loo_mse_start": float(loss0), "iterations": 0}
+    else:
+        def one(ls):
+            return problem(np.array([ls]), shared=True)[0]
 
-    def one(ls):
-        return problem(np.array([ls]), shared=True)[0]
-
-    grid = np.linspace(lo, hi, 19)
-    values = [one(g) for g in grid]
-    i = int(np.argmin(values))
-    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    res1 = minimize_scalar(one, bounds=(a, b), method="bounded", options={"xatol": 1e-4})
-    ls1 = float(res1.x) if res1.fun <= values[i] else float(grid[i])
-    loss1 = min(float(res1.fun), float(values[i]))
-    info = {"loo_mse_one": loss1, "sigma_one": float(np.exp(ls1)), "status": "ok", "iterations": int(res1.nfev),
-            "scan_sigma": np.exp(grid).tolist(), "scan_loo_mse": [float(v) for v in values]}
-    if select == "one":
-        info.update(loo_mse=loss1, n_evaluations=problem.evaluations)
-        return np.full(d, np.exp(ls1)), info
-
-    res = minimize(problem, np.full(d, ls1), jac=True, method="L-BFGS-B", bounds=[(lo, hi)] * d,
+        grid = np.linspace(lo, hi, 19)
+        values = [one(g) for g in grid]
+        i = int(np.argmin(values))
+        a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+        res1 = minimize_scalar(one, bounds=(a, b), method="bounded", options={"xatol": 1e-4})
+        ls1 = float(res1.x) if res1.fun <= values[i] else float(grid[i])
+        loss0 = min(float(res1.fun), float(values[i]))
+        x0 = np.full(d, ls1)
+        info = {"loo_mse_one": loss0, "sigma_one": float(np.exp(ls1)), "loo_mse_start": loss0, "iterations": int(res1.nfev),
+                "scan_sigma": np.exp(grid).tolist(), "scan_loo_mse": [float(v) for v in values]}
+        if select == "one":
+            info.update(loo_mse=loss0, n_evaluations=problem.evaluations, status="ok")
+            return np.exp(x0), info
+    res = minimize(problem, x0, jac=True, method="L-BFGS-B", bounds=[(lo, hi)] * d,
                    options={"maxiter": max_iter, "ftol": tol, "gtol": 1e-10})
-    ls = res.x if res.fun <= loss1 else np.full(d, ls1)
-    info.update(loo_mse=float(min(res.fun, loss1)), n_evaluations=problem.evaluations, iterations=int(res.nit),
+    ls = res.x if res.fun <= loss0 else x0
+    info.update(loo_mse=float(min(res.fun, loss0)), n_evaluations=problem.evaluations, iterations=int(res.nit),
                 status="ok" if res.success else str(res.message))
     return np.exp(ls), info
 
@@ -270,16 +277,20 @@ class GRNNRegressor(RegressorMixin, BaseEstimator):
         self.targets_ = Y.astype(float)
         t0 = time.perf_counter()
         self.selection_ = []
-        groups = [slice(j, j + 1) for j in range(Y.shape[1])] if self.per_output else [slice(None)]
-        rows = []
-        for g in groups:
-            if self.select == "none" or X.shape[0] < 3:
-                rows.append(sigma0)
-                continue
-            with threadpool_limits(1, user_api="blas"):  # small products: threads only contend
-                s, info = select_sigma(self.centres_, self.targets_[:, g], self.select, self.sigma_bounds, self.max_iter)
-            rows.append(s)
-            self.selection_.append(info)
+        groups = [slice(j, j + 1) for j in range(Y.shape[1])] if self.per_output and Y.shape[1] > 1 else [slice(None)]
+        rows, start = [], None
+        with threadpool_limits(1, user_api="blas"):  # small products: threads only contend
+            if self.per_output and len(groups) > 1 and self.select == "per_dimension" and X.shape[0] >= 3:
+                # every output's search starts from the shared kernel's σ (one scan instead of one per output)
+                start, _ = select_sigma(self.centres_, self.targets_, self.select, self.sigma_bounds, self.max_iter)
+            for g in groups:
+                if self.select == "none" or X.shape[0] < 3:
+                    rows.append(sigma0)
+                    continue
+                s, info = select_sigma(self.centres_, self.targets_[:, g], self.select, self.sigma_bounds, self.max_iter,
+                                       start=start)
+                rows.append(s)
+                self.selection_.append(info)
         self.sigma_ = np.vstack(rows)
         self.n_iter_ = max((int(i["iterations"]) for i in self.selection_), default=0)
         self.select_s_ = time.perf_counter() - t0

@@ -60,10 +60,11 @@ def document(res: GRNNFit) -> Document:
     rows = [[lab, *[_r(v, 4) for v in row], *[_r(v, 4) for v in rrow]] for lab, row, rrow in zip(labels, est.sigma_, raw)]
     s.tables.append(Table("σ", ["for", *[f"{c} (std)" for c in res.inputs], *[f"{c} ({res.units[c]})" for c in res.inputs]], rows))
     for lab, info in zip(labels, est.selection_):
-        s.text.append(f"{lab}: LOO error (scaled) {info['loo_mse']:.4g} with σ per dimension, {info['loo_mse_one']:.4g} "
-                      f"with the best single σ = {info['sigma_one']:.4g}; {info['n_evaluations']} LOO evaluations, "
-                      f"search status {info['status']}.")
-    if est.selection_:
+        start = (f"{info['loo_mse_one']:.4g} with the best single σ = {info['sigma_one']:.4g}" if info["sigma_one"] is not None
+                 else f"{info['loo_mse_start']:.4g} at the start (the shared kernel's σ)")
+        s.text.append(f"{lab}: LOO error (scaled) {info['loo_mse']:.4g} with the σ found, {start}; "
+                      f"{info['n_evaluations']} LOO evaluations, search status {info['status']}.")
+    if est.selection_ and "scan_sigma" in est.selection_[0]:
         info = est.selection_[0]
         s.figures.append(LineFigure("Leave-one-out error against one σ for every input", "σ (std, log₁₀)", [
             Panel("LOO error (scaled, log₁₀)", [Series("scan", np.log10(info["scan_sigma"]), np.log10(info["scan_loo_mse"])),

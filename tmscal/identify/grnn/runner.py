@@ -225,7 +225,7 @@ def _warnings(res: GRNNFit, ctx) -> None:
     for i, info in enumerate(est.selection_):
         if info["status"] != "ok":
             ctx.warn("sigma_search", f"the σ search (row {i}) stopped with {info['status']!r}; the best LOO point found is used "
-                     f"(LOO error {info['loo_mse']:.3g}, ≤ the best single σ's {info['loo_mse_one']:.3g})", degrades=False)
+                     f"(LOO error {info['loo_mse']:.3g}, ≤ its start's {info['loo_mse_start']:.3g})", degrades=False)
     lo, hi = res.recipe.grnn.sigma_bounds
     for i, row in enumerate(est.sigma_):
         at = [res.inputs[k] for k, s in enumerate(row) if s >= BOUND_SHARE * hi or s <= lo / BOUND_SHARE]
