@@ -33,6 +33,9 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 SELECT = ("none", "one", "per_dimension")
 CHUNK = 2048
 """Query rows evaluated at once (bounds the memory of a weight matrix to CHUNK × n_train)."""
+LOO_BLOCK = 4_000_000
+"""Kernel entries the LOO search holds at once (32 MB): one block for up to 2000 points, row
+blocks beyond, so the search's memory stays bounded for large datasets."""
 
 
 def _sq_dists(Za: np.ndarray, Zb: np.ndarray, k: int) -> np.ndarray:
@@ -48,11 +51,8 @@ def _exponent(Za: np.ndarray, Zb: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return A
 
 
-def _weights(A: np.ndarray, exclude_diagonal: bool = False) -> np.ndarray:
+def _weights(A: np.ndarray) -> np.ndarray:
     """Kernel weights ``exp(−A)`` with each row's largest scaled to 1 (the ratio is unchanged)."""
-    if exclude_diagonal:
-        A = A.copy()
-        np.fill_diagonal(A, np.inf)
     return np.exp(-(A - A.min(axis=1, keepdims=True)))
 
 
@@ -66,9 +66,16 @@ def nadaraya_watson(Zq: np.ndarray, Z: np.ndarray, Y: np.ndarray, sigma: np.ndar
 
 
 def loo_predictions(Z: np.ndarray, Y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Leave-one-out predictions, shape (n, o): point ``i`` predicted from the others (one kernel matrix)."""
-    W = _weights(_exponent(Z, Z, sigma), exclude_diagonal=True)
-    return (W @ Y) / W.sum(axis=1, keepdims=True)
+    """Leave-one-out predictions, shape (n, o): point ``i`` predicted from the others (one kernel matrix,
+    its diagonal removed; in blocks of rows)."""
+    n = Z.shape[0]
+    out = np.empty((n, Y.shape[1]))
+    for a in range(0, n, CHUNK):
+        A = _exponent(Z[a : a + CHUNK], Z, sigma)
+        A[np.arange(A.shape[0]), np.arange(a, a + A.shape[0])] = np.inf
+        W = _weights(A)
+        out[a : a + CHUNK] = (W @ Y) / W.sum(axis=1, keepdims=True)
+    return out
 
 
 class LooProblem:
@@ -106,28 +113,36 @@ class LooProblem:
         self.evaluations += 1
         Z, Z2, Y = self.Z, self.Z2, self.Y
         n, d = Z.shape
+        o = Y.shape[1]
         sigma = np.exp(np.broadcast_to(np.asarray(log_sigma, dtype=float), (d,)))
         c = 0.5 / sigma**2
         a = Z2 @ c
         one = np.ones((n, 1))
-        # A_ij = a_i + a_j − 2 Σ_k c_k z_ik z_jk as one product of augmented matrices
-        A = np.hstack([-2.0 * Z * c, a[:, None], one]) @ np.hstack([Z, one, a[:, None]]).T
-        A.flat[:: n + 1] = np.inf  # leave each point out of its own prediction
-        A -= A.min(axis=1, keepdims=True)
-        W = np.exp(-A, out=A)
-        s = W.sum(axis=1)
-        P = (W @ Y) / s[:, None]
-        R = (P - Y) / self.y_scale
-        o = Y.shape[1]
-        loss = float(np.mean(R**2))
-        # dL/dlog σ_k = 2/(n·o·σ_k²) Σ_ij G_ij D_ijk with D_ijk = (z_ik − z_jk)² and
-        # G_ij = W_ij Σ_o α_io (y_jo − P_io), α = R / (y_scale·s). The rows of G sum to zero, so
-        # Σ_ij G_ij D_ijk = Σ_j (Σ_i G_ij) z_jk² − 2 Σ_ij G_ij z_ik z_jk, and both sums come from
-        # H = Gᵀ·[1, Z] = Σ_o y_o ∘ Wᵀ(α_o·[1, Z]) − Wᵀ(β·[1, Z]) with β_i = Σ_o α_io P_io.
-        alpha = R / self.y_scale / s[:, None]
-        beta = np.sum(alpha * P, axis=1)
+        left, right = np.hstack([-2.0 * Z * c, a[:, None], one]), np.hstack([Z, one, a[:, None]])
         Z1 = np.hstack([one, Z])
-        V = W.T @ np.hstack([alpha[:, [j]] * Z1 for j in range(o)] + [beta[:, None] * Z1])
+        V = np.zeros((n, (o + 1) * (d + 1)))
+        sq = 0.0
+        rows = max(1, LOO_BLOCK // n)
+        for r0 in range(0, n, rows):  # blocks of rows bound the memory to LOO_BLOCK values
+            r1 = min(n, r0 + rows)
+            # A_ij = a_i + a_j − 2 Σ_k c_k z_ik z_jk as one product of augmented matrices
+            A = left[r0:r1] @ right.T
+            A[np.arange(r1 - r0), np.arange(r0, r1)] = np.inf  # leave each point out of its own prediction
+            A -= A.min(axis=1, keepdims=True)
+            W = np.exp(-A, out=A)
+            s = W.sum(axis=1)
+            P = (W @ Y) / s[:, None]
+            R = (P - Y[r0:r1]) / self.y_scale
+            sq += float(np.sum(R**2))
+            # dL/dlog σ_k = 2/(n·o·σ_k²) Σ_ij G_ij D_ijk with D_ijk = (z_ik − z_jk)² and
+            # G_ij = W_ij Σ_o α_io (y_jo − P_io), α = R / (y_scale·s). The rows of G sum to zero, so
+            # Σ_ij G_ij D_ijk = Σ_j (Σ_i G_ij) z_jk² − 2 Σ_ij G_ij z_ik z_jk, and both sums come from
+            # H = Gᵀ·[1, Z] = Σ_o y_o ∘ Wᵀ(α_o·[1, Z]) − Wᵀ(β·[1, Z]) with β_i = Σ_o α_io P_io.
+            alpha = R / self.y_scale / s[:, None]
+            beta = np.sum(alpha * P, axis=1)
+            Zb = Z1[r0:r1]
+            V += W.T @ np.hstack([alpha[:, [j]] * Zb for j in range(o)] + [beta[:, None] * Zb])
+        loss = sq / (n * o)
         H = -V[:, o * (d + 1):]
         for j in range(o):
             H += Y[:, [j]] * V[:, j * (d + 1):(j + 1) * (d + 1)]
@@ -141,45 +156,52 @@ def loo_loss(log_sigma: np.ndarray, Z: np.ndarray, Y: np.ndarray, y_scale: np.nd
     return LooProblem(Z, Y, y_scale)(log_sigma, shared)
 
 
-def select_sigma(Z: np.ndarray, Y: np.ndarray, select: str, bounds=(1e-3, 1e3), max_iter: int = 200, tol: float = 1e-9):
+def select_sigma(Z: np.ndarray, Y: np.ndarray, select: str, bounds=(1e-3, 1e3), max_iter: int = 200, tol: float = 1e-9,
+                 start: np.ndarray | None = None):
     """The σ (shape (d,)) minimising the LOO error, and what the search did.
 
-    ``"one"``: a scan of 25 values of ``log σ`` over ``bounds``, then a bounded Brent search
+    ``"one"``: a scan of 19 values of ``log σ`` over ``bounds``, then a bounded Brent search
     around the best; ``"per_dimension"``: from that single σ, L-BFGS-B on ``log σ_k`` with the
-    analytic gradient, each within ``bounds``.
+    analytic gradient, each within ``bounds``. With ``start`` (σ per dimension, from a search
+    of related data such as the same points' shared kernel), L-BFGS-B starts there and the scan is
+    skipped.
 
     Returns
     -------
     sigma : ndarray, shape (d,)
     info : dict
-        ``loo_mse`` (scaled), ``loo_mse_one`` and ``sigma_one`` (the best single σ), ``n_evaluations``,
-        ``status`` (``"ok"`` or the optimiser's message), ``iterations``, and the coarse scan
-        ``scan_sigma`` / ``scan_loo_mse``.
+        ``loo_mse`` (scaled), ``loo_mse_one`` and ``sigma_one`` (the best single σ; None when
+        started from ``start``), ``loo_mse_start``, ``n_evaluations``, ``status`` (``"ok"`` or the
+        optimiser's message), ``iterations``, and the coarse scan ``scan_sigma`` / ``scan_loo_mse``.
     """
     d = Z.shape[1]
     problem = LooProblem(Z, Y)
     lo, hi = np.log(bounds[0]), np.log(bounds[1])
+    if start is not None and select == "per_dimension":
+        x0 = np.clip(np.log(np.broadcast_to(np.asarray(start, dtype=float), (d,))), lo, hi)
+        loss0 = problem(x0)[0]
+        info = {"loo_mse_one": None, "sigma_one": None, "loo_mse_start": float(loss0), "iterations": 0}
+    else:
+        def one(ls):
+            return problem(np.array([ls]), shared=True)[0]
 
-    def one(ls):
-        return problem(np.array([ls]), shared=True)[0]
-
-    grid = np.linspace(lo, hi, 19)
-    values = [one(g) for g in grid]
-    i = int(np.argmin(values))
-    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    res1 = minimize_scalar(one, bounds=(a, b), method="bounded", options={"xatol": 1e-4})
-    ls1 = float(res1.x) if res1.fun <= values[i] else float(grid[i])
-    loss1 = min(float(res1.fun), float(values[i]))
-    info = {"loo_mse_one": loss1, "sigma_one": float(np.exp(ls1)), "status": "ok", "iterations": int(res1.nfev),
-            "scan_sigma": np.exp(grid).tolist(), "scan_loo_mse": [float(v) for v in values]}
-    if select == "one":
-        info.update(loo_mse=loss1, n_evaluations=problem.evaluations)
-        return np.full(d, np.exp(ls1)), info
-
-    res = minimize(problem, np.full(d, ls1), jac=True, method="L-BFGS-B", bounds=[(lo, hi)] * d,
+        grid = np.linspace(lo, hi, 19)
+        values = [one(g) for g in grid]
+        i = int(np.argmin(values))
+        a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+        res1 = minimize_scalar(one, bounds=(a, b), method="bounded", options={"xatol": 1e-4})
+        ls1 = float(res1.x) if res1.fun <= values[i] else float(grid[i])
+        loss0 = min(float(res1.fun), float(values[i]))
+        x0 = np.full(d, ls1)
+        info = {"loo_mse_one": loss0, "sigma_one": float(np.exp(ls1)), "loo_mse_start": loss0, "iterations": int(res1.nfev),
+                "scan_sigma": np.exp(grid).tolist(), "scan_loo_mse": [float(v) for v in values]}
+        if select == "one":
+            info.update(loo_mse=loss0, n_evaluations=problem.evaluations, status="ok")
+            return np.exp(x0), info
+    res = minimize(problem, x0, jac=True, method="L-BFGS-B", bounds=[(lo, hi)] * d,
                    options={"maxiter": max_iter, "ftol": tol, "gtol": 1e-10})
-    ls = res.x if res.fun <= loss1 else np.full(d, ls1)
-    info.update(loo_mse=float(min(res.fun, loss1)), n_evaluations=problem.evaluations, iterations=int(res.nit),
+    ls = res.x if res.fun <= loss0 else x0
+    info.update(loo_mse=float(min(res.fun, loss0)), n_evaluations=problem.evaluations, iterations=int(res.nit),
                 status="ok" if res.success else str(res.message))
     return np.exp(ls), info
 
@@ -255,16 +277,20 @@ class GRNNRegressor(RegressorMixin, BaseEstimator):
         self.targets_ = Y.astype(float)
         t0 = time.perf_counter()
         self.selection_ = []
-        groups = [slice(j, j + 1) for j in range(Y.shape[1])] if self.per_output else [slice(None)]
-        rows = []
-        for g in groups:
-            if self.select == "none" or X.shape[0] < 3:
-                rows.append(sigma0)
-                continue
-            with threadpool_limits(1, user_api="blas"):  # small products: threads only contend
-                s, info = select_sigma(self.centres_, self.targets_[:, g], self.select, self.sigma_bounds, self.max_iter)
-            rows.append(s)
-            self.selection_.append(info)
+        groups = [slice(j, j + 1) for j in range(Y.shape[1])] if self.per_output and Y.shape[1] > 1 else [slice(None)]
+        rows, start = [], None
+        with threadpool_limits(1, user_api="blas"):  # small products: threads only contend
+            if self.per_output and len(groups) > 1 and self.select == "per_dimension" and X.shape[0] >= 3:
+                # every output's search starts from the shared kernel's σ (one scan instead of one per output)
+                start, _ = select_sigma(self.centres_, self.targets_, self.select, self.sigma_bounds, self.max_iter)
+            for g in groups:
+                if self.select == "none" or X.shape[0] < 3:
+                    rows.append(sigma0)
+                    continue
+                s, info = select_sigma(self.centres_, self.targets_[:, g], self.select, self.sigma_bounds, self.max_iter,
+                                       start=start)
+                rows.append(s)
+                self.selection_.append(info)
         self.sigma_ = np.vstack(rows)
         self.n_iter_ = max((int(i["iterations"]) for i in self.selection_), default=0)
         self.select_s_ = time.perf_counter() - t0
