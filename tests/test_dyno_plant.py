@@ -165,3 +165,16 @@ def test_cli_help_lists_the_dyno_options(capsys):
         assert flag in out
     meta = json.loads((shipped_datasets() / "dyno" / "dataset.json").read_text())
     assert meta["provenance"]["command_line"] == "tmscal datasets make dyno --seed 0 --perturb 0 --dataset dyno"
+
+
+def test_report_document_and_metrics_of_the_shipped_dataset(shipped):
+    from tmscal.plants import dyno_report
+
+    m = dyno_report.metrics(shipped)
+    assert m["cases_by_campaign"] == {"steady": 9, "transient": 4, "validation": 3} and m["n_steady_holds"] == 36
+    assert m["steady_holds_settled_share"] >= dyno_report.SETTLED_SHARE
+    doc = dyno_report.document(shipped)
+    titles = [s.title for s in doc.sections]
+    assert titles[:2] == ["Dataset", "Steady holds"] and "Traces: validation" in titles
+    holds = next(s for s in doc.sections if s.title == "Steady holds").tables[0]
+    assert len(holds.rows) == 36

@@ -13,8 +13,11 @@ Cases (``campaign`` attribute):
 * ``transient``: :data:`TRANSIENT_SEGMENTS` open-loop segments at constant engine speed and
   bypass ratios, hence constant heater flows (one per segment, at least three), with random
   load steps and independent heater steps on both loops.
-* ``validation``: closed-loop runs over a range of speeds and loads with setpoint, heater and
-  cooling-water steps (the paper's Fig. 4); never used for fitting.
+* ``validation``: open-loop runs over a range of speeds and loads (the paper's Fig. 4) with
+  heater and cooling-water steps, the bypass ratios set at each change to the plant's
+  steady-state feedforward for a changing pair of target temperatures and then held (no feedback
+  trims them, so a model replaying the commands is not judged on the rig's own corrections);
+  never used for fitting.
 
 Every case starts at the plant's steady state for its first inputs. Sensors: thermocouple noise
 σ = 0.2 K on every temperature (after the thermocouple lag when the rig effects are on),
@@ -192,7 +195,9 @@ def _validation_spec(index, seed, k, params, effects, realism, plant) -> CaseSpe
     for a, b in zip(change, np.r_[change[1:], n_t]):
         u[a:b, :2] = _feedforward(plant, T_sp[a], Q[a], d[a])
     x0 = D.steady_state(plant, u[0], d[0])
-    return CaseSpec(index, seed, "validation", f"case{index:02d}-validation-{k}", params, effects, realism, d, u, T_sp, x0)
+    return CaseSpec(index, seed, "validation", f"case{index:02d}-validation-{k}", params, effects, realism, d, u, None, x0,
+                    {"targets_degC": "the bypass ratios are the plant's steady-state feedforward for changing targets, "
+                                     "held open loop"})
 
 
 def _lag(signal: np.ndarray, tau: float) -> np.ndarray:

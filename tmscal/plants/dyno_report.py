@@ -87,7 +87,8 @@ def document(ds: Dataset) -> Document:
     s.tables.append(Table("cases", ["case", "campaign", "duration (s)", "N (rpm)", "L (N·m)", "heater flows c, o (kg/s)"], rows,
                           note="steady: holds at fixed (N, L), settled by the rig's controller; transient: open loop at "
                                "constant speed and bypass ratios (constant heater flows), load and heater steps; "
-                               "validation: closed loop over speeds and loads, never fitted."))
+                               "validation: open loop over speeds and loads, the bypass ratios set to the "
+                               "plant's feedforward for changing targets and held, never fitted."))
     hs = holds(ds)
     share = settled_share(ds)
     sec = doc.section(

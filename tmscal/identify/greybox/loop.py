@@ -87,9 +87,9 @@ def loop_functions(params: dict, free: list[str], u: np.ndarray, d: np.ndarray, 
     return (lambda t: solve(t)[0]), (lambda t: solve(t)[1])
 
 
-def fit_loop(params: dict, free: list[str], u, d, x0, y) -> ParamFit:
+def fit_loop(params: dict, free: list[str], u, d, x0, y, *, prior_sd: float = PRIOR_SD, max_nfev: int = 50) -> ParamFit:
     """The free steady-state parameters of the whole loop, from ``params`` (bounded: films and conductances ≥ 0)."""
     res, jac = loop_functions(params, free, u, d, x0, y)
     lo = np.array([-np.inf if n.startswith("a") else 0.0 for n in free])
     th0 = np.array([params[n] for n in free])
-    return fit(res, jac, [th0], (lo, np.inf), free, max_nfev=50, prior=(th0, PRIOR_SD))
+    return fit(res, jac, [th0], (lo, np.inf), free, max_nfev=max_nfev, prior=(th0, prior_sd))

@@ -92,6 +92,10 @@ class GreyboxResult:
         return next(s for s in self.steps if s.name == name)
 
 
+class _Skipped(Exception):
+    """A step the recipe turned off."""
+
+
 class _Run:
     """The pipeline's bookkeeping: steps, warnings, parameters and their intervals."""
 
@@ -108,6 +112,8 @@ class _Run:
         t0 = time.perf_counter()
         try:
             yield s
+        except _Skipped:
+            s.status = "skipped"
         except (SolverError, DataError, ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
             if isinstance(exc, ConfigError):
                 raise
@@ -330,12 +336,15 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
 
         # 6. the whole loop at steady state
         with run.step("loop steady state") as s:
+            if not recipe.loop.enabled:
+                raise _Skipped
             free = [k for k in LOOP_PARAMS if k in run.params]
             u_pts = np.column_stack([mean(k) for k in D.INPUTS])
             d_pts = np.column_stack([mean(k) for k in D.DISTURBANCES])
             y_pts = np.column_stack([mean(k) for k in D.TEMPERATURES])
             x0_pts = np.vstack([_quasi_steady_states(run.params, _point_frame(p)) for p in points])
-            f = fit_loop(run.params, free, u_pts, d_pts, x0_pts, y_pts)
+            f = fit_loop(run.params, free, u_pts, d_pts, x0_pts, y_pts, prior_sd=recipe.loop.prior_sd,
+                         max_nfev=recipe.loop.max_nfev)
             before = float(np.sqrt(np.mean(fit_loop_residual(run.params, free, u_pts, d_pts, x0_pts, y_pts) ** 2)))
             s.fit = f
             run.take(f, step=s.name)

@@ -80,6 +80,13 @@ class EngineSpec(Section):
     filter_pole: float = Field(default=0.05, gt=0, description="λ of the filter 1/(s+λ)⁴ of (56), 1/s")
 
 
+class LoopSpec(Section):
+    enabled: bool = Field(default=True, description="fit the assembled model's equilibria to every steady point "
+                                                     "(films and the engine's 13 together) after the component steps")
+    prior_sd: float = Field(default=0.3, gt=0, description="relative sd of the prior about the component estimates")
+    max_nfev: int = Field(default=50, ge=1)
+
+
 class GreyboxRefineSpec(Section):
     enabled: bool = Field(default=False, description="refine every parameter jointly on simulation error "
                                                       "(tmscal.identify.estimate), from the two-step estimates")
@@ -128,5 +135,6 @@ class GreyboxRecipe(Recipe):
     exchanger: ExchangerSpec = Field(default_factory=ExchangerSpec)
     heater: HeaterSpec = Field(default_factory=HeaterSpec)
     engine: EngineSpec = Field(default_factory=EngineSpec)
+    loop: LoopSpec = Field(default_factory=LoopSpec)
     refine: GreyboxRefineSpec = Field(default_factory=GreyboxRefineSpec)
     engine_store: EngineStoreSpec = Field(default_factory=EngineStoreSpec)
