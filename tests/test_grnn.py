@@ -142,3 +142,18 @@ def test_loo_in_row_blocks_equals_one_block(monkeypatch):
     np.testing.assert_allclose(blocks[1], whole[1], rtol=1e-10)
     monkeypatch.setattr(estimator, "CHUNK", 8)
     np.testing.assert_allclose(loo_predictions(Z, Y, np.exp(ls)), whole_pred, rtol=1e-12)
+
+
+def test_sigma_on_a_subsample_keeps_every_point_a_centre():
+    rng = np.random.default_rng(10)
+    X = rng.uniform(size=(400, 2))
+    y = np.sin(5 * X[:, 0]) + 0.01 * rng.standard_normal(400)
+    full = GRNNRegressor().fit(X, y)
+    sub = GRNNRegressor(loo_points=150, random_state=1).fit(X, y)
+    assert sub.n_loo_ == 150 and full.n_loo_ == 400 and sub.centres_.shape == (400, 2)
+    Xt = rng.uniform(size=(200, 2))
+    truth = np.sin(5 * Xt[:, 0])
+    rmse = [np.sqrt(np.mean((m.predict(Xt) - truth) ** 2)) for m in (full, sub)]
+    assert rmse[1] < 0.05 and rmse[1] < 3 * rmse[0]  # a σ from fewer points is wider, and still serves all the centres
+    with pytest.raises(ValueError, match="loo_points"):
+        GRNNRegressor(loo_points=2).fit(X, y)

@@ -224,6 +224,11 @@ class GRNNRegressor(RegressorMixin, BaseEstimator):
         Search bounds of each σ.
     max_iter : int
         L-BFGS-B iterations of the per-dimension search.
+    loo_points : int, optional
+        Choose σ on at most this many of the fitting points (a subsample drawn with
+        ``random_state``); every point stays a centre. The search costs ``n²`` per evaluation.
+    random_state : int
+        Seeds that subsample.
 
     Attributes
     ----------
@@ -238,17 +243,22 @@ class GRNNRegressor(RegressorMixin, BaseEstimator):
         The LOO search per row of ``sigma_`` (empty with ``select="none"``).
     select_s_ : float
         Wall time of the σ search, s.
+    n_loo_ : int
+        Points the σ search ran on (all of them unless ``loo_points`` is smaller).
     n_iter_ : int
         Most search iterations of any row of ``sigma_`` (0 without a search).
     n_features_in_ : int
     """
 
-    def __init__(self, sigma=0.13, select="per_dimension", per_output=False, sigma_bounds=(1e-3, 1e3), max_iter=200):
+    def __init__(self, sigma=0.13, select="per_dimension", per_output=False, sigma_bounds=(1e-3, 1e3), max_iter=200,
+                 loo_points=None, random_state=0):
         self.sigma = sigma
         self.select = select
         self.per_output = per_output
         self.sigma_bounds = sigma_bounds
         self.max_iter = max_iter
+        self.loo_points = loo_points
+        self.random_state = random_state
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
@@ -274,6 +284,12 @@ class GRNNRegressor(RegressorMixin, BaseEstimator):
         scale = X.std(axis=0)
         self.scale_ = np.where(scale > 0, scale, 1.0)
         self.centres_ = (X - self.mean_) / self.scale_
+        if self.loo_points is not None and (isinstance(self.loo_points, bool) or int(self.loo_points) < 3):
+            raise ValueError(f"loo_points must be a whole number >= 3 or None, got {self.loo_points!r}")
+        search = np.arange(X.shape[0])
+        if self.loo_points is not None and X.shape[0] > self.loo_points:
+            search = np.sort(np.random.default_rng(self.random_state).choice(X.shape[0], int(self.loo_points), replace=False))
+        self.n_loo_ = int(search.size)
         self.targets_ = Y.astype(float)
         t0 = time.perf_counter()
         self.selection_ = []
@@ -282,12 +298,12 @@ class GRNNRegressor(RegressorMixin, BaseEstimator):
         with threadpool_limits(1, user_api="blas"):  # small products: threads only contend
             if self.per_output and len(groups) > 1 and self.select == "per_dimension" and X.shape[0] >= 3:
                 # every output's search starts from the shared kernel's σ (one scan instead of one per output)
-                start, _ = select_sigma(self.centres_, self.targets_, self.select, self.sigma_bounds, self.max_iter)
+                start, _ = select_sigma(self.centres_[search], self.targets_[search], self.select, self.sigma_bounds, self.max_iter)
             for g in groups:
                 if self.select == "none" or X.shape[0] < 3:
                     rows.append(sigma0)
                     continue
-                s, info = select_sigma(self.centres_, self.targets_[:, g], self.select, self.sigma_bounds, self.max_iter,
+                s, info = select_sigma(self.centres_[search], self.targets_[search][:, g], self.select, self.sigma_bounds, self.max_iter,
                                        start=start)
                 rows.append(s)
                 self.selection_.append(info)

@@ -108,5 +108,5 @@ def load_grnn(path) -> GRNNModel:
     est.centres_, est.targets_, est.sigma_ = a["centres"].astype(float), a["targets"].astype(float), a["sigma"].astype(float)
     est.n_features_in_ = est.centres_.shape[1]
     est._y_ndim = 2
-    est.selection_, est.n_iter_, est.select_s_ = [], 0, 0.0
+    est.selection_, est.n_iter_, est.select_s_, est.n_loo_ = [], 0, 0.0, 0
     return GRNNModel(pl["input_names"], pl["output_names"], pl["input_units"], pl["output_units"], est, pl.get("meta", {}))

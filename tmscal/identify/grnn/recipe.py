@@ -39,6 +39,8 @@ class GRNNSpec(Section):
     per_output: bool = Field(default=False, description="a σ vector per output instead of one kernel for all outputs")
     sigma_bounds: tuple[float, float] = (1e-3, 1e3)
     max_iter: int = Field(default=200, ge=1)
+    loo_points: int | None = Field(default=5000, ge=3, description="choose σ on at most this many of the fitting points "
+                                   "(a seeded subsample; every point stays a centre): the search costs n² per evaluation")
 
     @field_validator("sigma")
     @classmethod

@@ -122,7 +122,8 @@ def fit(recipe: GRNNRecipe, store_dir=None, dataset=None) -> GRNNFit:
     X = ds.table[inputs].to_numpy(float)
     Y = ds.table[outputs].to_numpy(float)
     g = recipe.grnn
-    est = GRNNRegressor(sigma=g.sigma, select=g.select, per_output=g.per_output, sigma_bounds=g.sigma_bounds, max_iter=g.max_iter)
+    est = GRNNRegressor(sigma=g.sigma, select=g.select, per_output=g.per_output, sigma_bounds=g.sigma_bounds, max_iter=g.max_iter,
+                        loo_points=g.loo_points, random_state=recipe.seed)
     t0 = time.perf_counter()
     try:
         est.fit(X[fit_rows], Y[fit_rows])
@@ -204,7 +205,7 @@ def metrics(res: GRNNFit) -> dict:
                       zip(res.outputs if est.sigma_.shape[0] > 1 else ["all"], est.sigma_raw())},
         **headline(res),
         "predict_s": res.predict_s,
-        "n_centres": int(est.centres_.shape[0]), "n_test": res.test.n,
+        "n_centres": int(est.centres_.shape[0]), "n_loo": int(est.n_loo_), "n_test": res.test.n,
         "n_cases": {k: len(v) for k, v in res.split.items()},
         "select": res.recipe.grnn.select, "per_output": res.recipe.grnn.per_output,
         "search": {label: {k: v for k, v in info.items() if not k.startswith("scan")}
@@ -226,6 +227,9 @@ def _warnings(res: GRNNFit, ctx) -> None:
         if info["status"] != "ok":
             ctx.warn("sigma_search", f"the σ search (row {i}) stopped with {info['status']!r}; the best LOO point found is used "
                      f"(LOO error {info['loo_mse']:.3g}, ≤ its start's {info['loo_mse_start']:.3g})", degrades=False)
+    if est.selection_ and est.n_loo_ < est.centres_.shape[0]:
+        ctx.warn("sigma_on_subsample", f"σ was chosen on {est.n_loo_} of the {est.centres_.shape[0]} fitting points "
+                 f"([grnn] loo_points); all of them are centres", degrades=False)
     lo, hi = res.recipe.grnn.sigma_bounds
     for i, row in enumerate(est.sigma_):
         at = [res.inputs[k] for k, s in enumerate(row) if s >= BOUND_SHARE * hi or s <= lo / BOUND_SHARE]
