@@ -102,6 +102,15 @@ DESCRIPTIONS = {
     "T_low_out": "LT radiator outlet",
     "fan": "fan speed command (both fans)", "pump_ht": "HT pump speed command", "pump_lt": "LT pump speed command",
     **{k: HB.DESCRIPTIONS[k] for k in MAP_HEATS},
+    "T_amb": "ambient temperature", "p_amb": "ambient pressure", "v": "vehicle speed", "T_eng": "engine torque",
+    "n_eng": "engine speed", "Q_mL": "left motor heat to coolant", "Q_mR": "right motor heat to coolant",
+    "Q_gen": "generator heat to coolant", "Q_ctl": "controllers' heat to coolant (inverters, rectifier, DC/DC)",
+    "Q_high": "heat into the HT circuit", "Q_low": "heat into the LT circuit", "Q_rad_ht": "HT radiator heat to the air",
+    "Q_rad_lt": "LT radiator heat to the air", "V_ht": "HT circuit flow", "V_lt": "LT circuit flow",
+    "m_air": "air flow through both radiators", "T_air_mid": "air between the radiators",
+    "T_air_out": "air after the HT radiator (the fans' inlet)", "P_fan": "both fans' shaft power (S11)-(S12)",
+    "P_pump_ht": "HT pump shaft power (S13)-(S14)", "P_pump_lt": "LT pump shaft power (S13)-(S14)",
+    "n_fan": "fan speed", "n_pump_ht": "HT pump speed", "n_pump_lt": "LT pump speed",
 }
 
 # Pressure-drop tables per branch (flow l/min, pressure drop kPa): the suppliers' data the

@@ -241,7 +241,6 @@ def drive_loads(cycle, p: dict, b: dict, T_amb: float = 25.0, p_amb: float = 101
         corr = (p["SOC_ref"] - s) * E_batt / p["tau_soc"] / 1000.0
         target = float(np.clip(P_bus[k] / p["eta_dcac"] + corr, 0.0, P_gen_max))
         n = n_eng[k]
-        w = n * np.pi / 30.0
         P_ice = target
         for _ in range(3):  # P_ICE = P_gen + L_g(T_ICE, n), T_ICE = 9550 P_ICE / n
             P_ice = target + float(tables.generator(9550.0 * P_ice / n, n))

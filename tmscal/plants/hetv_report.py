@@ -187,6 +187,9 @@ def document(ds: Dataset) -> Document:
         f"({'ok' if m['heat_balance_ok'] else 'FAILED'}, tolerance {HM.BALANCE_TOLERANCE_PCT:g} %).",
         f"Made by `{ds.provenance['command_line']}`.",
     )
+    doc.section("Signals").tables.append(Table(
+        "Channels of the dataset", ["channel", "unit", "role", "meaning"],
+        [[c.name, c.unit, c.role, hetv.DESCRIPTIONS.get(c.name, "")] for c in ds.channels]))
     plant = {k: v["value"] for k, v in ds.provenance["plant_params"].items()}
     reference_section(doc, reference_runs(plant, ds.provenance["vehicle_params"]))
     doc.section("Component maps", "The radiators' heat dissipation against air flow (at half and full coolant flow), the fan "
