@@ -89,8 +89,10 @@ def main():
         else:
             print(f"{label:62s} {s:9.2f} {c:9.2f} {r[j]:10.4f} {e[j]:14.3f} {r.min():11.4f} {e.max():13.3f}")
     if not args.no_peer:
-        print(f"\nspeed-up, ours (5 outputs, one kernel) over the peer (1 output): {peer_fit_s[0] / fit_s[0]:.0f}x wall, "
-              f"{peer_fit_s[1] / fit_s[1]:.0f}x CPU; test R2 of {args.output}: ours {r2s[j]:.4f}, peer {pr2:.4f}")
+        for what, (w, c), r in (("one kernel", fit_s, r2s), ("a sigma vector per output", fit_po, r2_po)):
+            print(f"\nspeed-up, ours (5 outputs, {what}) over the peer (1 output): {peer_fit_s[0] / w:.0f}x wall, "
+                  f"{peer_fit_s[1] / c:.0f}x CPU; test R2 of {args.output}: ours {r[j]:.4f}, peer {pr2:.4f}; "
+                  f"ours on all five {r.min():.4f} at worst")
         print(f"peer bandwidths (input units): {np.round(kr.bw, 4).tolist()}; ours σ (input units): "
               f"{np.round(m.sigma_raw()[0], 4).tolist()}")
     if args.seeds:
