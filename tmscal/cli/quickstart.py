@@ -30,7 +30,7 @@ from tmscal.paths import repo_root, shipped_datasets, shipped_recipes
 
 TIERS = ("default", "full", "skip")
 
-PARALLEL_COMMANDS = ("identify",)
+PARALLEL_COMMANDS = ("identify", "calibrate")
 """Recipe commands that take ``--jobs``."""
 
 
