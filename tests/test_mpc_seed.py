@@ -175,3 +175,17 @@ def test_subsystems_naming_unknown_errors_or_inputs_is_a_config_error():
         first_move(full, seed_errors(TARGETS), X0, U_PREV, D0, subsystems=[(["nope"], ["fan"])])
     with pytest.raises(ConfigError, match="more than one subsystem"):
         first_move(full, seed_errors(TARGETS), X0, U_PREV, D0, subsystems=[(["e_high"], ["fan"]), (["e_high"], ["pump_low"])])
+
+
+def test_a_limit_side_beyond_no_bound_is_no_bound_so_the_slack_keeps_its_unit():
+    """``[-1e9, 130]`` (TOML has no null) is the one-sided limit ``(None, 130)``: the same QP, the slack
+    in kelvin, not in half-widths of a 5e8 K range."""
+    full = block_model([0, 1, 2, 3], [0, 1, 2])
+    x0 = np.array([99.0, 62.0, 10.0, 5.0])
+    tight = {"T_high_out": (None, 99.5)}
+    a, ma = first_move(full, seed_errors(TARGETS), x0, U_PREV, D0, rate=1.0, limits=tight)
+    b, mb = first_move(full, seed_errors(TARGETS), x0, U_PREV, D0, rate=1.0, limits={"T_high_out": (-1e9, 99.5)})
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_array_equal(ma.mqp_[0].A, mb.mqp_[0].A)
+    free, _ = first_move(full, seed_errors(TARGETS), x0, U_PREV, D0, rate=1.0)
+    assert a[0] > free[0] + 1e-3  # the limit acts: more fan than without it

@@ -57,6 +57,8 @@ from tmscal.results import SolveResult
 
 BIG = 1e20
 """Stands for an infinite bound in the QP data."""
+NO_BOUND = 1e9
+"""An output limit at or beyond ``±NO_BOUND`` is no bound (TOML has no null: ``[-1e9, 120.0]`` is "at most 120")."""
 QP_SOLVERS = ("daqp", "osqp", "qpoases")
 """The QP solvers the MPC can use. DAQP is the default: on this problem (dense, tens of unknowns,
 hundreds of inequalities, warm-started from the previous active set) it was the fastest of the
@@ -292,7 +294,9 @@ class MPC(PredictiveController):
     rate_limits : dict, optional
         ``{input: max |Δu| per sample}`` in the input's unit.
     limits : dict, optional
-        ``{output: (lo, hi)}`` softened by the slack (``None`` on a side: no bound).
+        ``{output: (lo, hi)}`` softened by the slack (``None``, or beyond ``±NO_BOUND`` as a TOML
+        recipe must write it, on a side: no bound; a one-sided limit's slack is in the output's unit,
+        a two-sided one's in its half-width).
     slack_weight : tuple of float
         ``(ρ₁, ρ₂)`` per unit of normalised violation.
     discretisation : {"zoh", "euler"}
@@ -383,7 +387,8 @@ class MPC(PredictiveController):
         ref_kind = [("ref", sig.references.index(e.reference)) if isinstance(e.reference, str) else ("const", float(e.reference))
                     for e in errors]
         price = np.array([self.objective.energy.get(n, 0.0) for n in used])
-        lims = [(used.index(n), -np.inf if a is None else float(a), np.inf if b is None else float(b)) for n, (a, b) in self.limits.items()]
+        lims = [(used.index(n), -np.inf if a is None or a <= -NO_BOUND else float(a), np.inf if b is None or b >= NO_BOUND else float(b))
+                for n, (a, b) in self.limits.items()]
         # normalisation of inputs
         lo, hi = [], []
         for i, n in enumerate(m.input_names):

@@ -208,10 +208,34 @@ def preview_gains(plant: Model, spec: StepTestSpec, tests: StepTests) -> dict:
     return out
 
 
+_CACHE: dict = {}
+CACHE_SIZE = 8
+"""Identifications kept per process: the controllers of one condition (an MPC and a baseline tuned on
+the same model) run the same tests once."""
+
+
 def identify_from_steps(plant: Model, spec: StepTestSpec, x0, d_cycle, dt: float, name: str = "step_test",
                         seed: int = 0) -> tuple[LinearFit, StepTests]:
-    """Run the step tests at the spec's operating point and fit the linear model to them."""
+    """Run the step tests at the spec's operating point and fit the linear model to them (cached per
+    process on the plant's equations and parameters, the spec, the start and the operating point)."""
     u0, d0 = operating_point(plant, spec, d_cycle)
+    import hashlib
+
+    from tmscal.models.casadi_tools import fingerprint
+
+    key = hashlib.sha1(b"|".join([fingerprint(plant.f).encode(), np.asarray(plant.p, float).tobytes(),
+                                  spec.model_dump_json().encode(), np.asarray(x0, float).tobytes(), u0.tobytes(),
+                                  d0.tobytes(), repr((float(dt), name, seed)).encode()])).hexdigest()
+    if key in _CACHE:
+        return _CACHE[key]
+    out = _identify(plant, spec, x0, u0, d0, dt, name, seed)
+    if len(_CACHE) >= CACHE_SIZE:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = out
+    return out
+
+
+def _identify(plant, spec, x0, u0, d0, dt, name, seed):
     tests = run_step_tests(plant, spec, x0, u0, d0, dt)
     states, inputs, dists = _signals(plant, spec)
     meta = {"identified_from": f"step tests on plant {plant.name!r}", "excited": tests.excited,
