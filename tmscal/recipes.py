@@ -31,7 +31,8 @@ from tmscal.tomlfiles import explain, read_toml
 _KINDS: dict[str, tuple[str, type["Recipe"]]] = {}
 _RUNNERS: dict[str, Callable] = {}
 # Modules whose import registers their recipe kinds (so a kind of another command is recognised).
-KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sindy", "tmscal.ocp_assessment", "tmscal.identify.grnn.runner")
+KIND_MODULES = ("tmscal.validation", "tmscal.loop_recipe", "tmscal.identify.sindy", "tmscal.ocp_assessment",
+                "tmscal.calibrate.runner", "tmscal.identify.grnn.runner", "tmscal.identify.greybox")
 
 
 class Section(BaseModel):
