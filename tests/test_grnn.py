@@ -125,3 +125,35 @@ def test_casadi_function_gives_the_predictions():
     step[1, 0] = h
     fd = (np.asarray(f(Eq + step)) - np.asarray(f(Eq - step))).ravel() / (2 * h)
     np.testing.assert_allclose(J[:, 1], fd, rtol=1e-5, atol=1e-9)  # column-major: E[1, 0] is entry 1
+
+
+def test_loo_in_row_blocks_equals_one_block(monkeypatch):
+    from tmscal.identify.grnn import estimator
+
+    rng = np.random.default_rng(9)
+    Z = rng.normal(size=(50, 3))
+    Y = np.c_[np.sin(Z[:, 0]), Z[:, 1] * Z[:, 2]]
+    ls = np.log([0.6, 0.8, 1.1])
+    whole = LooProblem(Z, Y)(ls)
+    whole_pred = loo_predictions(Z, Y, np.exp(ls))
+    monkeypatch.setattr(estimator, "LOO_BLOCK", 7 * 50)  # blocks of 7 rows
+    blocks = LooProblem(Z, Y)(ls)
+    assert blocks[0] == pytest.approx(whole[0], rel=1e-12)
+    np.testing.assert_allclose(blocks[1], whole[1], rtol=1e-10)
+    monkeypatch.setattr(estimator, "CHUNK", 8)
+    np.testing.assert_allclose(loo_predictions(Z, Y, np.exp(ls)), whole_pred, rtol=1e-12)
+
+
+def test_sigma_on_a_subsample_keeps_every_point_a_centre():
+    rng = np.random.default_rng(10)
+    X = rng.uniform(size=(400, 2))
+    y = np.sin(5 * X[:, 0]) + 0.01 * rng.standard_normal(400)
+    full = GRNNRegressor().fit(X, y)
+    sub = GRNNRegressor(loo_points=150, random_state=1).fit(X, y)
+    assert sub.n_loo_ == 150 and full.n_loo_ == 400 and sub.centres_.shape == (400, 2)
+    Xt = rng.uniform(size=(200, 2))
+    truth = np.sin(5 * Xt[:, 0])
+    rmse = [np.sqrt(np.mean((m.predict(Xt) - truth) ** 2)) for m in (full, sub)]
+    assert rmse[1] < 0.05 and rmse[1] < 3 * rmse[0]  # a σ from fewer points is wider, and still serves all the centres
+    with pytest.raises(ValueError, match="loo_points"):
+        GRNNRegressor(loo_points=2).fit(X, y)

@@ -42,6 +42,8 @@ from tmscal.plants import fluids
 from tmscal.progress import of
 
 FIXED = ("C_c", "C_o", "C_w")
+OUTLET_RANGE = (-30.0, 250.0)
+"""degC: a free run whose simulated measured temperatures leave this range has diverged."""
 """Parameters never fitted: the fluids' specific heats."""
 
 
@@ -90,6 +92,10 @@ class GreyboxResult:
         return next(s for s in self.steps if s.name == name)
 
 
+class _Skipped(Exception):
+    """A step the recipe turned off."""
+
+
 class _Run:
     """The pipeline's bookkeeping: steps, warnings, parameters and their intervals."""
 
@@ -106,6 +112,8 @@ class _Run:
         t0 = time.perf_counter()
         try:
             yield s
+        except _Skipped:
+            s.status = "skipped"
         except (SolverError, DataError, ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
             if isinstance(exc, ConfigError):
                 raise
@@ -328,12 +336,15 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
 
         # 6. the whole loop at steady state
         with run.step("loop steady state") as s:
+            if not recipe.loop.enabled:
+                raise _Skipped
             free = [k for k in LOOP_PARAMS if k in run.params]
             u_pts = np.column_stack([mean(k) for k in D.INPUTS])
             d_pts = np.column_stack([mean(k) for k in D.DISTURBANCES])
             y_pts = np.column_stack([mean(k) for k in D.TEMPERATURES])
             x0_pts = np.vstack([_quasi_steady_states(run.params, _point_frame(p)) for p in points])
-            f = fit_loop(run.params, free, u_pts, d_pts, x0_pts, y_pts)
+            f = fit_loop(run.params, free, u_pts, d_pts, x0_pts, y_pts, prior_sd=recipe.loop.prior_sd,
+                         max_nfev=recipe.loop.max_nfev)
             before = float(np.sqrt(np.mean(fit_loop_residual(run.params, free, u_pts, d_pts, x0_pts, y_pts) ** 2)))
             s.fit = f
             run.take(f, step=s.name)
@@ -394,12 +405,17 @@ def _validate(model: Model, fr, name: str) -> ValidationRun:
     u, d = _measured_inputs(fr)
     t = _col(fr, "t")
     x0 = initial_state(D.params_of(model), fr)
-    res = simulate(model, t, x0, u, d, method="rk4", substeps=D.SUBSTEPS)
+    # a free run diverges when what is measured leaves its physical range, not when a state the rig
+    # does not measure (a heater coil at a trickle of flow) passes the model's nominal bound
+    res = simulate(model, t, x0, u, d, method="rk4", substeps=D.SUBSTEPS, check_bounds=False)
     n = res.y.shape[0]
     meas = {k: _col(fr, k)[:n] for k in D.TEMPERATURES}
     sim = {k: res.y[:, model.output_names.index(k)] for k in D.TEMPERATURES}
-    rmse = {k: float(M.rmse(meas[k], sim[k])) if res.success else float("nan") for k in D.TEMPERATURES}
-    return ValidationRun(name, t[:n], meas, sim, rmse, res.status)
+    lo, hi = OUTLET_RANGE
+    bad = [k for k in D.TEMPERATURES if not np.all(np.isfinite(sim[k]) & (sim[k] > lo) & (sim[k] < hi))]
+    status = res.status if res.status != "ok" else ("diverged" if bad else "ok")
+    rmse = {k: float(M.rmse(meas[k], sim[k])) if status == "ok" else float("nan") for k in D.TEMPERATURES}
+    return ValidationRun(name, t[:n], meas, sim, rmse, status)
 
 
 # --- joint refinement -----------------------------------------------------------------------------
