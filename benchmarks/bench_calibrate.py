@@ -52,7 +52,8 @@ def peer_condition(problem, values, setpoint):
             up[i], um[i] = (hi, lo) if g_u[i] >= 0 else (lo, hi)
         step = np.zeros(m.nd)
         step[problem.i_cond] = np.asarray(lp.directions) * np.asarray(lp.steps)
-        runs = [(up, d0), (um, d0), (u0, d0 + step), (u0, d0 - step)]
+        lo, hi = (np.asarray(b, dtype=float) for b in problem.d_bounds)  # the disturbance steps stay in the ranges
+        runs = [(up, d0), (um, d0), (u0, np.clip(d0 + step, lo, hi)), (u0, np.clip(d0 - step, lo, hi))]
         Y = []
         for uu, dd in runs:
             sol = solve_ivp(lambda t, xx: m.rhs(xx, uu, dd), (0, t_eval[-1]), x, method="LSODA", t_eval=t_eval, rtol=1e-6, atol=1e-8)

@@ -147,3 +147,26 @@ def test_jit_builds_outside_the_working_directory(tmp_path, monkeypatch):
     Y = np.asarray(fn(np.zeros((m.nx, 2)), np.ones((m.nu, 2)), np.zeros((m.nd, 2)), m.p))
     assert Y.shape == (m.ny, 8) and np.all(np.isfinite(Y))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_recalibration_shortfalls_are_warnings():
+    """Undetermined, negative or inaccurate coefficients degrade the run; an RMSE beyond the
+    accepted ratio is said without degrading; a clean recalibration says nothing."""
+    from types import SimpleNamespace
+
+    from tmscal.calibrate.new_engine import warn_acceptance
+
+    warned = []
+    ctx = SimpleNamespace(warn=lambda code, msg, degrades=True: warned.append((code, degrades)))
+    r = recipe()
+    fit = SimpleNamespace(coefficients=["a1_1", "a2_1"], identified=np.array([1e-3, -0.01]), std_error=np.array([2e-4, 1e-4]))
+    run = SimpleNamespace(recipe=r, fit=fit)
+    warn_acceptance(run, {"a_rel_error": {"a1_1": 0.3, "a2_1": -1.5}, "a_max_rel_error": 1.5, "rmse_after": 2.2,
+                          "rmse_nominal": 1.9, "rmse_after_over_nominal": 2.2 / 1.9}, ctx)
+    assert warned == [("recalibration_undetermined", True), ("recalibration_negative", True),
+                      ("recalibration_inaccurate", True), ("recalibration_rmse", False)]
+    warned.clear()
+    fit.identified, fit.std_error = np.array([1e-3, 0.01]), np.array([1e-5, 1e-4])
+    warn_acceptance(run, {"a_rel_error": {"a1_1": 0.01, "a2_1": -0.02}, "a_max_rel_error": 0.02,
+                          "rmse_after": 2.0, "rmse_nominal": 1.9, "rmse_after_over_nominal": 2.0 / 1.9}, ctx)
+    assert warned == []

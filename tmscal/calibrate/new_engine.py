@@ -239,6 +239,32 @@ def metrics(run: RecalibrationRun) -> dict:
     return out
 
 
+def warn_acceptance(run: RecalibrationRun, m: dict, ctx) -> None:
+    """What the recalibration did not achieve, as warnings: coefficients the logs do not
+    determine, or (with the truth known) identified beyond ``max_rel_error``, degrade the run
+    (the new calibration rests on them); an RMSE after recalibration beyond
+    ``max_rmse_over_nominal`` times the nominal engine's is said, not degrading (the loop holds)."""
+    rc = run.recipe.recalibration
+    rel_se = {k: abs(se / v) if v else math.inf for k, v, se in zip(run.fit.coefficients, run.fit.identified, run.fit.std_error)}
+    loose = {k: v for k, v in rel_se.items() if v > rc.max_rel_std_error}
+    if loose:
+        ctx.warn("recalibration_undetermined", "the logs do not determine " + ", ".join(
+            f"{k} (standard error {100 * v:.0f} % of its value)" for k, v in loose.items())
+            + f" (accepted: {100 * rc.max_rel_std_error:g} %): longer or richer logs (speeds, loads) are needed", degrades=True)
+    negative = [k for k, v in zip(run.fit.coefficients, run.fit.identified) if v < 0]
+    if negative:
+        ctx.warn("recalibration_negative", f"identified heat-rejection coefficients below zero: {', '.join(negative)}",
+                 degrades=True)
+    if "a_max_rel_error" in m and m["a_max_rel_error"] > rc.max_rel_error:
+        worst = max(m["a_rel_error"], key=lambda k: abs(m["a_rel_error"][k]))
+        ctx.warn("recalibration_inaccurate", f"identified coefficients off the true ones by up to "
+                 f"{100 * m['a_max_rel_error']:.0f} % ({worst}; accepted {100 * rc.max_rel_error:g} %)", degrades=True)
+    ratio = m.get("rmse_after_over_nominal")
+    if ratio is not None and ratio > rc.max_rmse_over_nominal:
+        ctx.warn("recalibration_rmse", f"closed-loop RMSE after recalibration {m['rmse_after']:.2f} K is {ratio:.2f} times "
+                 f"the nominal engine's {m['rmse_nominal']:.2f} K (accepted {rc.max_rmse_over_nominal:g})", degrades=False)
+
+
 def _heat_error(run: RecalibrationRun) -> dict:
     """Per loop, the largest relative error of the identified heat rejection over the recipe's speed and load ranges."""
     r = run.recipe

@@ -178,6 +178,12 @@ class RecalibrationRecipe(Section):
     settle_after_speed_s: float = Field(default=20.0, ge=0)
     sensor_lags: list[float] = Field(default_factory=lambda: [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
     forgetting: float = Field(default=1.0, gt=0, le=1)
+    max_rel_std_error: float = Field(default=0.05, gt=0, description="a coefficient whose standard error is above this "
+                                     "share of its value is not determined by the logs: a degrading warning")
+    max_rel_error: float = Field(default=0.05, gt=0, description="with the true coefficients in the dataset's provenance "
+                                 "(simulated logs): the largest relative error accepted (issue 15: 5 %)")
+    max_rmse_over_nominal: float = Field(default=1.10, gt=0, description="closed-loop RMSE after recalibration over the "
+                                         "nominal engine's under its own calibration, largest accepted (issue 15: 1.1)")
     figure: Fig14Recipe = Field(default_factory=Fig14Recipe)
 
 

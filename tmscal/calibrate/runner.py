@@ -299,6 +299,7 @@ def run_fitness_svm(recipe: CalibrateRecipe, ctx: RunContext):
         if ctx.artifacts is not None:
             rec.new.save(ctx.artifacts / "calibration.json")
         m = new_engine.metrics(rec)
+        new_engine.warn_acceptance(rec, m, ctx)
         m["engine"] = new_engine.register(rec, m, ctx)
         return m, new_engine.document(rec, m), rec.dataset
     res = run(recipe, ctx)
