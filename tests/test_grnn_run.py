@@ -1,6 +1,7 @@
 """The HETV dataset makers, the ``kind = "grnn"`` recipe end to end, and the plant running on the fitted GRNN."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -95,6 +96,38 @@ def test_hetv_plant_runs_on_the_fitted_grnn(grnn_run):
         runs[name] = dict(zip(m.output_names, res.y.T))
     assert np.max(np.abs(runs["grnn"]["T_high_in"] - runs["bench"]["T_high_in"])) < 2.0
     assert np.max(np.abs(runs["grnn"]["Q_blk"] - runs["bench"]["Q_blk"])) < 15.0
+
+
+def test_grnn_recipe_is_the_shared_identify_recipe_without_what_only_time_series_have(tmp_path):
+    from tmscal.identify.grnn.recipe import GRNNRecipe
+    from tmscal.identify.grnn.runner import _split
+    from tmscal.recipes import load_recipe
+
+    path = tmp_path / "g.toml"
+    base = 'kind = "grnn"\ndataset = "bench"\n'
+    for extra, named in (('[filter]\nkind = "forward"\nwindow = 3\n', "[filter]"), ('[split]\nby = "time"\n', 'split.by = "time"'),
+                         ('[[ladder]]\nname = "a"\nset = {}\n', "[[ladder]]"), ('[split]\nrefit = false\n', "split.refit")):
+        path.write_text(base + extra)
+        with pytest.raises(ConfigError, match=f"g.toml: .*takes no {re.escape(named)}"):
+            load_recipe(path, "identify")
+    path.write_text(base + '[[compare]]\nname = "bad"\nset = { "grnn.select" = "all" }\n')
+    with pytest.raises(ConfigError, match="'bad' sets an invalid recipe: grnn.select"):
+        load_recipe(path, "identify")
+    # a variant is the shared layer's: the whole recipe with its overrides, named <recipe>:<variant>,
+    # without comparisons, evaluation datasets or acceptance of its own
+    path.write_text(base + '[evaluate]\ndatasets = ["other"]\n[[compare]]\nname = "fixed"\nset = { "grnn.select" = "none" }\n'
+                    '[acceptance]\n"min_r2_test" = ">= 0.9"\n')
+    r = load_recipe(path, "identify")
+    v = r.compared(r.compare[0])
+    assert isinstance(v, GRNNRecipe) and v.name == "g:fixed" and v.grnn.select == "none"
+    assert (v.compare, v.evaluate.datasets, v.acceptance) == ([], [], {}) and r.grnn.select == "per_dimension"
+    # split.subset: that many cases, dealt over the three sets
+    ds = make_hetv_bench(seed=3, points=60, name="bench")
+    sets = _split(GRNNRecipe.model_validate({"kind": "grnn", "split": {"subset": 20}}), ds)
+    dealt = sorted(sum(sets.values(), []))
+    assert len(dealt) == len(set(dealt)) == 20 and [len(sets[s]) for s in ("train", "validation", "test")] == [12, 4, 4]
+    whole = _split(GRNNRecipe.model_validate({"kind": "grnn"}), ds)
+    assert sorted(sum(whole.values(), [])) == list(range(60))
 
 
 def test_plant_options_are_checked():

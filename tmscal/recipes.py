@@ -69,25 +69,6 @@ class Recipe(Section):
     path: str = Field(default="", exclude=True)
 
 
-class CompareSpec(Section):
-    """A ``[[compare]]`` variant: a name and dotted-key overrides (as ``--set``), run on the same data and split."""
-
-    name: str
-    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value, as --set")
-
-
-def variant_recipe(recipe: "Recipe", variant: CompareSpec) -> "Recipe":
-    """``recipe`` with ``variant``'s overrides, without comparisons or acceptance of its own; named
-    ``<recipe>:<variant>``. :class:`ConfigError` naming the variant and the key at fault."""
-    data = recipe.model_dump(mode="json", exclude={"compare", "acceptance"})
-    label = f"{recipe.path or recipe.name}: [[compare]] {variant.name!r}"
-    for key, value in variant.set.items():
-        set_dotted(data, key, value, f"{label}: {key!r}")
-    out = validate(type(recipe), data, label)
-    out.name, out.path = f"{recipe.name}:{variant.name}", recipe.path
-    return out
-
-
 def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
     """Class decorator: recipes of ``kind`` belong to ``command`` and validate as this class."""
 
@@ -181,7 +162,7 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
         No such file.
     ConfigError
         Not a UTF-8 TOML file, a file name that cannot name a run, an unknown kind, a kind of
-        another command, unknown or invalid keys (in ``[[compare]]`` variants too).
+        another command, unknown or invalid keys (a kind's own validation checks its variants).
     """
     for module in KIND_MODULES:
         importlib.import_module(module)
@@ -206,7 +187,6 @@ def load_recipe(path: str | Path, command: str, *, dataset: str | None = None, o
     recipe.name, recipe.path = path.stem, str(path)
     for key, rule in recipe.acceptance.items():
         parse_threshold(rule, key, path)
-    _check_variants(cls, recipe, str(path))
     return recipe
 
 
@@ -226,20 +206,6 @@ def validate(cls: type[Recipe], data: dict, where: str) -> Recipe:
         return cls.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(f"{where}: {explain(exc, cls)}") from None
-
-
-def _check_variants(cls: type[Recipe], recipe: Recipe, where: str) -> None:
-    """Each ``[[compare]]`` variant (``{name, set}``) is a valid recipe of the same kind, now
-    rather than after the main fit."""
-    for i, variant in enumerate(getattr(recipe, "compare", None) or []):
-        changes = getattr(variant, "set", None)
-        if not isinstance(changes, dict):
-            continue
-        data = recipe.model_dump(mode="json", exclude={"compare"})
-        label = f"{where}: [[compare]] {getattr(variant, 'name', i)!r}"
-        for key, value in changes.items():
-            set_dotted(data, key, value, f"{label}: {key!r}")
-        validate(cls, data, label)
 
 
 # -- acceptance ---------------------------------------------------------------------

@@ -290,17 +290,23 @@ def identify(kind: IdentifyKind, recipe: IdentifyRecipe, executor: Executor | No
     return res
 
 
+def load_like(name: str, channels: list, units: dict, what: str, store_dir=None):
+    """Dataset ``name`` of the ``[evaluate]`` list, checked to have ``channels`` in ``units``
+    (:class:`ConfigError` naming the dataset and the channel otherwise)."""
+    ds = store.load(name, store_dir)
+    missing = [c for c in channels if c not in ds.channel_names]
+    if missing:
+        raise ConfigError(f"[evaluate] dataset {name!r} lacks the {what}'s channels {missing}")
+    for c in channels:
+        if ds.channel(c).unit != units[c]:
+            raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the {what}'s in {units[c]}")
+    return ds
+
+
 def evaluate_on(kind: IdentifyKind, res: Identified, name: str, executor, progress, store_dir=None) -> E.SetErrors:
     """Free-run the final models on every case of dataset ``name`` (fitted elsewhere)."""
-    ds = store.load(name, store_dir)
-    roles = res.roles
-    missing = [c for c in roles.all if c not in ds.channel_names]
-    if missing:
-        raise ConfigError(f"[evaluate] dataset {name!r} lacks the model's channels {missing}")
-    for c in roles.all:
-        if ds.channel(c).unit != res.units[c]:
-            raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the model's in {res.units[c]}")
-    pieces = whole_cases(ds, roles)
+    ds = load_like(name, res.roles.all, res.units, "model", store_dir)
+    pieces = whole_cases(ds, res.roles)
     kind.prepare(res, pieces)
     return E.evaluate_set(res.final, res.attribute, pieces, res.judge, executor, progress, f"free run: {name}")
 
@@ -310,9 +316,7 @@ def compare_variant(kind: IdentifyKind, recipe: IdentifyRecipe, variant, executo
     (``status = "failed"`` and the message when it cannot be fitted)."""
     row = {"name": variant.name, "set": variant.set}
     try:
-        vr = recipe.variant(variant.set, f"[[compare]] {variant.name!r}", keep_ladder=True)
-        vr.name = f"{recipe.name}:{variant.name}"
-        res = identify(kind, vr, executor, progress, compare=False, store_dir=store_dir)
+        res = identify(kind, recipe.compared(variant), executor, progress, compare=False, store_dir=store_dir)
     except TmscalError as exc:
         row.update({"status": "failed", "message": str(exc)})
         return row

@@ -117,3 +117,10 @@ class IdentifyRecipe(Recipe):
         out = type(self).model_validate({**data, "compare": []})
         out.name, out.path = self.name, self.path
         return out
+
+    def compared(self, variant: CompareSpec) -> "IdentifyRecipe":
+        """The whole recipe again with a ``[[compare]]`` variant's overrides (its ladder kept),
+        named ``<recipe>:<variant>``."""
+        out = self.variant(variant.set, f"[[compare]] {variant.name!r}", keep_ladder=True)
+        out.name = f"{self.name}:{variant.name}"
+        return out

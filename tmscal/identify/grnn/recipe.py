@@ -5,31 +5,26 @@
     kind = "grnn"
     dataset = "hetv-bench"        # a dataset whose cases are points (or any dataset: every sample is a point)
     [channels]                    # inputs (default: the dataset's inputs and disturbances), outputs
-    [split]                       # fractions of the cases, seeded by the recipe's seed, stratified by attributes
+    [split]                       # fractions of the cases, seeded by the recipe's seed, stratified by attributes; subset
     [grnn]                        # sigma, select ("per_dimension" | "one" | "none"), per_output, sigma_bounds
     [evaluate]                    # datasets = [...]: other datasets the fitted GRNN is tested on
     [[compare]]                   # variants (name, set = {"grnn.select" = "none"}) fitted on the same split
+
+The recipe is an identify recipe (:class:`~tmscal.identify.spec.IdentifyRecipe`: the shared
+``[split]``, ``[evaluate]`` and ``[[compare]]``); what only time series have (``[filter]``,
+``[derivatives]``, ``[[ladder]]``, ``split.by = "time"``, ``split.refit = false``,
+``evaluate.initial_state``) is refused: a point has no time axis, and σ is always chosen and
+the centres taken on train + validation.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
-from tmscal.recipes import CompareSpec, Recipe, Section, register
-
-
-class PointSplit(Section):
-    fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    stratify: list[str] = Field(default_factory=list, description="case attributes split alike")
-
-    @field_validator("fractions")
-    @classmethod
-    def _sum_to_one(cls, v):
-        if any(f <= 0 for f in v) or abs(sum(v) - 1.0) > 1e-9:
-            raise ValueError(f"split fractions must be three positive numbers summing to 1, got {list(v)}")
-        return v
+from tmscal.identify.spec import DerivativeSpec, EvaluateSpec, FilterSpec, IdentifyRecipe
+from tmscal.recipes import Section, register
 
 
 class GRNNSpec(Section):
@@ -51,13 +46,21 @@ class GRNNSpec(Section):
         return v
 
 
-class PointEvaluate(Section):
-    datasets: list[str] = Field(default_factory=list, description="other datasets to test the fitted GRNN on")
+_POINTS = "a GRNN's data are points, not time series"
 
 
 @register("grnn", "identify")
-class GRNNRecipe(Recipe):
-    split: PointSplit = Field(default_factory=PointSplit)
+class GRNNRecipe(IdentifyRecipe):
     grnn: GRNNSpec = Field(default_factory=GRNNSpec)
-    evaluate: PointEvaluate = Field(default_factory=PointEvaluate)
-    compare: list[CompareSpec] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _points_only(self):
+        refused = [what for what, given in (
+            ("[filter]", self.filter != FilterSpec()), ("[derivatives]", self.derivatives != DerivativeSpec()),
+            ("[[ladder]]", bool(self.ladder)), ('split.by = "time"', self.split.by != "case"),
+            ("split.refit = false", not self.split.refit),
+            ("evaluate.initial_state", self.evaluate.initial_state != EvaluateSpec().initial_state)) if given]
+        if refused:
+            raise ValueError(f"kind \"grnn\" takes no {', '.join(refused)}: {_POINTS} (σ is chosen by leave-one-out "
+                             "on train + validation, whose points are the centres)")
+        return self

@@ -81,8 +81,12 @@ def document(res: GRNNFit) -> Document:
         s = doc.section("Comparisons", "Variants of this recipe fitted on the same split.")
         s.tables.append(Table("Variants", ["variant", "overrides", "min R² test", "max RMSE test", "σ search (s)",
                                            "this recipe's min R² minus the variant's"],
-                              [[r["name"], ", ".join(f"{k} = {v}" for k, v in r["set"].items()), _r(r["min_r2_test"]),
-                                _r(r["max_rmse_test"], 3), _r(r["select_s"], 3), _r(r["delta_min_r2_test"])] for r in res.comparison]))
+                              [[r["name"], ", ".join(f"{k} = {v}" for k, v in r["set"].items()), _r(r.get("min_r2_test")),
+                                _r(r.get("max_rmse_test"), 3), _r(r.get("select_s"), 3), _r(r.get("delta_min_r2_test"))]
+                               for r in res.comparison]))
+        for r in res.comparison:
+            if r["status"] == "failed":
+                s.text.append(f"{r['name']} failed: {r['message']}")
 
     s = doc.section("Data and split", f"Dataset {ds.name} ({ds.content_sha256()[:12]}): {ds.n_cases} cases, {len(ds.table)} points. "
                     f"Split by case with seed {res.recipe.seed}: " + ", ".join(f"{k} {len(v)}" for k, v in res.split.items())

@@ -19,12 +19,13 @@ import numpy as np
 
 from tmscal import metrics as M
 from tmscal.data import store
-from tmscal.errors import ConfigError
+from tmscal.errors import ConfigError, TmscalError
 from tmscal.identify.grnn.estimator import GRNNRegressor
 from tmscal.identify.grnn.model import GRNNModel
 from tmscal.identify.grnn.recipe import GRNNRecipe
-from tmscal.identify.splits import split_cases
-from tmscal.recipes import runner, variant_recipe
+from tmscal.identify.runner import load_like
+from tmscal.identify.splits import split_cases, subset_cases
+from tmscal.recipes import runner
 
 TRUTH = {"hetv-bench": "tmscal.plants.hetv_bench:noise_free"}
 """Dataset makers (``provenance["plant"]``) that can give the noise-free outputs of their points:
@@ -112,11 +113,20 @@ def _truth(ds, X: np.ndarray) -> np.ndarray | None:
     return getattr(importlib.import_module(module), fn)(ds, X)
 
 
+def _split(recipe: GRNNRecipe, ds) -> dict:
+    """Case indices of train / validation / test (of ``split.subset`` cases when it is given)."""
+    sp, cases = recipe.split, list(range(ds.n_cases))
+    if sp.subset is not None:
+        cases = subset_cases(ds.cases, sp.subset, sp.stratify, recipe.seed)
+    dealt = split_cases([ds.cases[i] for i in cases], sp.fractions, sp.stratify, recipe.seed)
+    return {s: [cases[i] for i in idx] for s, idx in dealt.items()}
+
+
 def fit(recipe: GRNNRecipe, store_dir=None, dataset=None) -> GRNNFit:
     """Split, fit (σ by LOO on train + validation), and test the GRNN of ``recipe``."""
     ds = dataset if dataset is not None else store.load(recipe.dataset, store_dir)
     inputs, outputs = roles(recipe, ds)
-    split = split_cases(ds.cases, recipe.split.fractions, recipe.split.stratify, recipe.seed)
+    split = _split(recipe, ds)
     fit_rows = _rows(ds, split["train"] + split["validation"])
     test_rows = _rows(ds, split["test"])
     X = ds.table[inputs].to_numpy(float)
@@ -154,13 +164,7 @@ def fit(recipe: GRNNRecipe, store_dir=None, dataset=None) -> GRNNFit:
 
 def evaluate_on(res: GRNNFit, name: str, store_dir=None) -> PointErrors:
     """The fitted GRNN's errors on every point of dataset ``name`` (fitted elsewhere)."""
-    ds = store.load(name, store_dir)
-    missing = [c for c in res.inputs + res.outputs if c not in ds.channel_names]
-    if missing:
-        raise ConfigError(f"[evaluate] dataset {name!r} lacks the GRNN's channels {missing}")
-    for c in res.inputs + res.outputs:
-        if ds.channel(c).unit != res.units[c]:
-            raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the GRNN's in {res.units[c]}")
+    ds = load_like(name, res.inputs + res.outputs, res.units, "GRNN", store_dir)
     X, Y = ds.table[res.inputs].to_numpy(float), ds.table[res.outputs].to_numpy(float)
     return PointErrors.of(res.outputs, Y, res.model.predict(X))
 
@@ -238,6 +242,21 @@ def _warnings(res: GRNNFit, ctx) -> None:
                      "bound the GRNN ignores that input (the data do not resolve its effect)", degrades=False)
 
 
+def _compare(res: GRNNFit, variant, ctx) -> dict:
+    """A ``[[compare]]`` variant fitted on the same split: its headline row, or ``status = "failed"``
+    with the message (and a warning), as the shared layer's comparisons do."""
+    row = {"name": variant.name, "set": variant.set}
+    try:
+        other = fit(res.recipe.compared(variant), ctx.store, dataset=res.dataset)
+    except TmscalError as exc:
+        ctx.warn("comparison_failed", f"[[compare]] {variant.name!r} failed: {exc}")
+        return {**row, "status": "failed", "message": str(exc)}
+    row.update({"status": "ok", **headline(other),
+                "outputs": {k: {"r2_test": other.test.r2[k], "rmse_test": other.test.rmse[k]} for k in other.outputs}})
+    row["delta_min_r2_test"] = headline(res)["min_r2_test"] - row["min_r2_test"]
+    return row
+
+
 @runner("grnn")
 def run_grnn(recipe: GRNNRecipe, ctx):
     """The ``grnn`` runner: fit and test, the ``[evaluate]`` datasets, the ``[[compare]]`` variants, the artifact, the report."""
@@ -246,12 +265,7 @@ def run_grnn(recipe: GRNNRecipe, ctx):
     res = fit(recipe, ctx.store)
     for name in recipe.evaluate.datasets:
         res.evaluate[name] = evaluate_on(res, name, ctx.store)
-    for variant in recipe.compare:
-        other = fit(variant_recipe(recipe, variant), ctx.store, dataset=res.dataset)
-        row = {"name": variant.name, "set": variant.set, **headline(other),
-               "outputs": {k: {"r2_test": other.test.r2[k], "rmse_test": other.test.rmse[k]} for k in other.outputs}}
-        row["delta_min_r2_test"] = headline(res)["min_r2_test"] - row["min_r2_test"]
-        res.comparison.append(row)
+    res.comparison = [_compare(res, variant, ctx) for variant in recipe.compare]
     _warnings(res, ctx)
     if ctx.artifacts is not None:
         res.model.save(ctx.artifacts / "grnn.json")
