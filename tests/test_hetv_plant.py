@@ -55,6 +55,23 @@ def test_fan_and_pump_power_are_S11_to_S14():
     assert C.pump_shaft_power(8.0, 130.0, 1050.0, 0.65) == pytest.approx(8.0 * 130e3 / 1050.0 / 0.65, rel=1e-12)
 
 
+def test_a_windmilling_fan_draws_no_power_and_a_driven_one_its_s11_power():
+    """Ram air through a stopped or slow fan turns (S11)-(S12) negative (the pressure rise is
+    negative): the fan drive gives nothing back, so the plant's P_fan is 0 there, never below."""
+    model = hetv.hetv_model()
+    d = np.array([25.0, 101.325, 60.0, 900.0, 1500.0, 5.0, 5.0, 10.0, 10.0])
+    P = {}
+    for n_fan in (0.0, 300.0, 3000.0):
+        u = np.array([n_fan, 3000.0, 3000.0])
+        y = dict(zip(model.output_names, model.output(hetv.initial_state(model, 25.0, u), u, d)))
+        assert y["n_fan"] == n_fan and y["m_air"] > 2.0  # ram air flows through the cores either way
+        P[n_fan] = y["P_fan"]
+    assert P[0.0] == 0.0 and P[300.0] == 0.0
+    # the same point by (S11)-(S12) is negative: that is what is clipped
+    assert C.fan_isentropic_power(2.5, 25.0, -40.0, 101325.0, 0.3) < 0
+    assert P[3000.0] > 3.0
+
+
 def test_resistances_fit_their_pressure_drop_tables():
     rows = hetv.PRESSURE_DROP_TABLES["blk"]
     R = C.quadratic_resistance(*zip(*rows))

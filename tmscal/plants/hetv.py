@@ -45,7 +45,8 @@ outputs
     the twelve temperatures; ``Q_blk Q_ic1 Q_ici Q_ic2 Q_oil`` (kW, the map's), ``Q_high``,
     ``Q_low`` (heat into each circuit), ``Q_rad_ht``, ``Q_rad_lt`` (kW to the air);
     ``V_ht``, ``V_lt`` (l/min), ``m_air`` (kg/s), ``T_air_mid``, ``T_air_out`` (degC);
-    ``P_fan``, ``P_pump_ht``, ``P_pump_lt`` (kW shaft power); ``n_fan n_pump_ht n_pump_lt``.
+    ``P_fan``, ``P_pump_ht``, ``P_pump_lt`` (kW shaft power; the fans' is never negative: ram air
+    turning a slow or stopped fan gives no power back to its drive); ``n_fan n_pump_ht n_pump_lt``.
 
 Integration
 -----------
@@ -108,7 +109,7 @@ DESCRIPTIONS = {
     "Q_high": "heat into the HT circuit", "Q_low": "heat into the LT circuit", "Q_rad_ht": "HT radiator heat to the air",
     "Q_rad_lt": "LT radiator heat to the air", "V_ht": "HT circuit flow", "V_lt": "LT circuit flow",
     "m_air": "air flow through both radiators", "T_air_mid": "air between the radiators",
-    "T_air_out": "air after the HT radiator (the fans' inlet)", "P_fan": "both fans' shaft power (S11)-(S12)",
+    "T_air_out": "air after the HT radiator (the fans' inlet)", "P_fan": "both fans' shaft power (S11)-(S12), 0 when windmilling",
     "P_pump_ht": "HT pump shaft power (S13)-(S14)", "P_pump_lt": "LT pump shaft power (S13)-(S14)",
     "n_fan": "fan speed", "n_pump_ht": "HT pump speed", "n_pump_lt": "LT pump speed",
 }
@@ -286,7 +287,9 @@ def _equations(x, u, d, p, heat_map):
     node("T_high_out", "vol_hrad", "Cm_hrad", mdot_ht, h(T["T_high_in"]), -Q_rad_ht)
     node("T_low_out", "vol_lrad", "Cm_lrad", mdot_lt, h(T["T_low_in"]), -Q_rad_lt)
 
-    W_fan = C.fan_isentropic_power(m_fan, T_air_out, dp_fan, p_amb * 1000.0, eta_f, C_AIR)
+    # (S11)-(S12) turn negative when the ram pressure exceeds the fan's rise (dp_fan < 0, the rotor
+    # windmilling); the fan drive does not regenerate, so it then draws nothing
+    W_fan = ca.fmax(C.fan_isentropic_power(m_fan, T_air_out, dp_fan, p_amb * 1000.0, eta_f, C_AIR), 0.0)
     rhs = ca.vertcat(*(xdot[k] for k in TEMPERATURES),
                      (u[0] - n_fan) / P["tau_fan"], (u[1] - n_ht) / P["tau_ht"], (u[2] - n_lt) / P["tau_lt"])
     Q_high = Q_map[0] + Q_map[1] + Q_map[2]
