@@ -59,10 +59,10 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model, Signal, signals
 from tmscal.plants import coolant
 from tmscal.plants import components as C
+from tmscal.plants import parameters as PA
 
 SPLIT = 0.48
 """Fixed share of the ED pump flow through the inverter branch: ``m_2 = SPLIT·m_1``."""
@@ -178,29 +178,17 @@ PARAM_NAMES = list(PLANT)
 
 def nominal_params() -> dict[str, float]:
     """The nominal plant parameters by name (units and meaning in :data:`PLANT`)."""
-    return {k: v[0] for k, v in PLANT.items()}
+    return PA.nominal(PLANT)
 
 
 def perturb(params: dict[str, float], F: float, rng: np.random.Generator) -> dict[str, float]:
-    """Every parameter scaled by its own factor drawn uniformly from ``[1 − F, 1 + F]``.
+    """Every parameter scaled by its own factor drawn uniformly from ``[1 − F, 1 + F]``
+    (:func:`tmscal.plants.parameters.perturbed`).
 
     Works on any dict of physical parameters (plant or vehicle). The flow split
     :data:`SPLIT` is a fixed property of the layout, not a parameter, so it stays exact.
-    Factors are drawn in the dict's order, so the same ``rng`` state gives the same plant.
     """
-    if not 0.0 <= F < 1.0:
-        raise ValueError(f"perturbation F must be in [0, 1), got {F}")
-    factors = rng.uniform(1.0 - F, 1.0 + F, size=len(params))
-    return {k: float(v * f) for (k, v), f in zip(params.items(), factors)}
-
-
-def _vector(params: dict | None) -> np.ndarray:
-    merged = nominal_params()
-    unknown = set(params or {}) - set(merged)
-    if unknown:
-        raise ConfigError(f"unknown BEV plant parameters {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}")
-    merged.update(params or {})
-    return np.array([merged[k] for k in PARAM_NAMES], dtype=float)
+    return PA.perturbed(params, F, rng)
 
 
 def chiller_cop(T_evap, T_amb):
@@ -392,7 +380,7 @@ def _model(params: dict | None, energy: bool) -> Model:
         name,
         x=x, u=u, d=d, p=p, xdot=xdot, y=y,
         states=states, inputs=inputs, disturbances=disturbances, outputs=outputs, params=par,
-        p_value=_vector(params),
+        p_value=PA.vector(PLANT, params, "BEV"),
         meta={
             "integrator": "rk4",
             "substeps": SUBSTEPS,

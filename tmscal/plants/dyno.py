@@ -51,6 +51,7 @@ import numpy as np
 from tmscal.errors import ConfigError, SolverError
 from tmscal.models.protocol import Model, Signal, signals
 from tmscal.plants import fluids
+from tmscal.plants import parameters as PA
 
 LOOPS = ("c", "o")
 INPUTS = ["gamma_c", "gamma_o", "Q_ht_c", "Q_ht_o"]
@@ -200,10 +201,7 @@ def param_units() -> dict[str, str]:
 
 def perturb(params: dict[str, float], F: float, rng: np.random.Generator) -> dict[str, float]:
     """Every parameter but the fluid properties and the room temperature scaled by its own factor in ``[1 − F, 1 + F]``."""
-    if not 0.0 <= F < 1.0:
-        raise ConfigError(f"perturbation F must be in [0, 1), got {F}")
-    factors = rng.uniform(1.0 - F, 1.0 + F, size=len(params))
-    return {k: (v if k in PROPERTIES or k == "T_room" else float(v * f)) for (k, v), f in zip(params.items(), factors)}
+    return PA.perturbed(params, F, rng, fixed={*PROPERTIES, "T_room"})
 
 
 # --- component relations (floats, numpy arrays or CasADi symbols) ----------------------------

@@ -70,6 +70,7 @@ from tmscal.models.protocol import Model, Signal, signals
 from tmscal.plants import coolant
 from tmscal.plants import components as C
 from tmscal.plants import hetv_bench as HB
+from tmscal.plants import parameters as PA
 
 N_FAN_MAX = 5000.0
 N_PUMP_MAX = 4000.0
@@ -184,16 +185,7 @@ HEAT_MAPS = ("bench",)
 
 def nominal_params() -> dict[str, float]:
     """Nominal plant and bench-map parameters by name (units and meaning in :data:`PARAMS`)."""
-    return {k: v[0] for k, v in PARAMS.items()}
-
-
-def _vector(params: dict | None) -> np.ndarray:
-    merged = nominal_params()
-    unknown = set(params or {}) - set(merged)
-    if unknown:
-        raise ConfigError(f"unknown HETV plant parameters {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}")
-    merged.update(params or {})
-    return np.array([merged[k] for k in PARAM_NAMES], dtype=float)
+    return PA.nominal(PARAMS)
 
 
 # --- the equations ---------------------------------------------------------------------------
@@ -403,7 +395,7 @@ def hetv_model(params: dict | None = None, heat_map: str = "bench", energy: bool
     return Model.from_expressions(
         name, x=x, u=u, d=d, p=p, xdot=rhs, y=y,
         states=states, inputs=inputs, disturbances=disturbances, outputs=outputs, params=par,
-        p_value=_vector(params),
+        p_value=PA.vector(PARAMS, params, "HETV"),
         meta={"integrator": "rk4", "substeps": SUBSTEPS, "heat_map": key, "symbolic": "SX" if key == "bench" else "MX",
               "integrator_reason": "intercooler volumes (seconds) and actuator lags (1-2 s) are the fastest modes; "
               "hydraulics are algebraic, so fixed-step RK4 with 2 sub-steps per 1 s sample is stable and accurate"},

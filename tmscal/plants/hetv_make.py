@@ -30,6 +30,7 @@ from tmscal.parallel import Executor
 from tmscal.plants import hetv
 from tmscal.plants import hetv_bench as HB
 from tmscal.plants import hetv_powertrain as HP
+from tmscal.plants import parameters as PA
 from tmscal.plants.hetv_cycle import state_durations, training_cycle
 
 DT = 1.0
@@ -61,27 +62,12 @@ class Realism:
         return Realism(self.noise_T * k, self.noise_flow * k)
 
 
-def perturb_params(params: dict, F: float, rng: np.random.Generator) -> dict:
-    """Each parameter not in :data:`FIXED` scaled by its own factor drawn from ``[1 − F, 1 + F]``;
-    an efficiency (``eta*``) has its loss ``1 − η`` scaled instead, so it stays below 1."""
-    if not 0.0 <= F < 1.0:
-        raise ConfigError(f"perturb must be in [0, 1), got {F}")
-    factors = rng.uniform(1.0 - F, 1.0 + F, size=len(params))
-
-    def one(k, v, f):
-        if k in FIXED:
-            return float(v)
-        return float(1 - (1 - v) * f) if k.startswith("eta") else float(v * f)
-
-    return {k: one(k, v, f) for (k, v), f in zip(params.items(), factors)}
-
-
 def plant_params(seed: int, perturb: float) -> tuple[dict, dict]:
     """The plant (with its bench map) and vehicle parameters of ``--seed S --perturb F``."""
     plant, vehicle = hetv.nominal_params(), HP.nominal_vehicle()
     if perturb:
         rng = np.random.default_rng([seed, 0])
-        plant, vehicle = perturb_params(plant, perturb, rng), perturb_params(vehicle, perturb, rng)
+        plant, vehicle = (PA.perturbed(q, perturb, rng, fixed=FIXED, efficiencies=True) for q in (plant, vehicle))
     return plant, vehicle
 
 
