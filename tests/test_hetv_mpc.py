@@ -46,6 +46,20 @@ def test_sum_abs_du_over_several_inputs_in_shares_of_their_ranges_and_a_scale():
         MetricSpec(kind="sum_abs_du", input="fan", inputs=["pump"])
 
 
+def test_comparison_gives_differences_and_ratios_against_the_compared_controller():
+    from types import SimpleNamespace
+
+    from tmscal.validation import comparison
+
+    recipe = SimpleNamespace(conditions={"hot": None}, controllers={"mpc": None, "base": None}, compare=["base"],
+                             metrics={"E": None, "s": None})
+    by = {"mpc": {"hot": {"cost": 2.0, "E": 9.0, "s": 0.0}}, "base": {"hot": {"cost": 4.0, "E": 10.0, "s": 0.0}}}
+    out = comparison(recipe, by)
+    assert out["hot"]["mpc"] == {"cost_ratio_base": 0.5, "E_minus_base": -1.0, "E_ratio_base": 0.9,
+                                 "s_minus_base": 0.0, "s_ratio_base": None}  # no ratio to a zero
+    assert out["hot"]["base"] == {}
+
+
 HETV_D = {"T_amb": 45.0, "p_amb": 101.325, "v": 30.0, "T_eng": 900.0, "n_eng": 3800.0, "Q_mL": 5.0, "Q_mR": 5.0,
           "Q_gen": 10.0, "Q_ctl": 10.0}
 

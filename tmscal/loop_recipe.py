@@ -148,7 +148,7 @@ class ClosedLoopRecipe(Recipe):
     noise: dict[str, float] = Field(default_factory=dict, description="measurement noise σ per output")
     metrics: dict[str, MetricSpec] = Field(default_factory=dict)
     compare: list[str] = Field(default_factory=list, description="controllers every other is compared with "
-                               "(cost_ratio_<c>, <metric>_minus_<c> under comparison.<condition>.<controller>)")
+                               "(cost_ratio_<c>, <metric>_minus_<c>, <metric>_ratio_<c> under comparison.<condition>.<controller>)")
     plots: list[PlotSpec] = Field(default_factory=list, description="figures of the report beside the standard ones")
 
     @field_validator("controllers")

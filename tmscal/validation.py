@@ -216,8 +216,9 @@ def run_closed_loop_recipe(recipe, ctx):
 
 
 def comparison(recipe, by_controller: dict) -> dict:
-    """Per condition and controller: ``cost_ratio_<c>`` (cost / c's cost) and ``<metric>_minus_<c>``
-    for every named metric, against each controller ``c`` of ``recipe.compare``."""
+    """Per condition and controller: ``cost_ratio_<c>`` (cost / c's cost), ``<metric>_minus_<c>`` and
+    ``<metric>_ratio_<c>`` (None where c's is 0) for every named metric, against each controller
+    ``c`` of ``recipe.compare``."""
     out = {}
     for cond in recipe.conditions:
         out[cond] = {}
@@ -232,5 +233,6 @@ def comparison(recipe, by_controller: dict) -> dict:
                 for k in recipe.metrics:
                     a, b = m.get(k), o.get(k)
                     row[f"{k}_minus_{other}"] = a - b if a is not None and b is not None else None
+                    row[f"{k}_ratio_{other}"] = a / b if a is not None and b else None
             out[cond][name] = row
     return out
