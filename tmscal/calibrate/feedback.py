@@ -273,9 +273,14 @@ def margins(L_of_w, w_lo=1e-6, w_hi=1e3, n=1500) -> Margins:
     return Margins(gm, pm, wpm, wgm)
 
 
-def control_margins(L: control.StateSpace) -> dict:
-    """python-control's ``margin`` of the same loop: ``{gain, phase_deg, w_gain_crossover, w_phase_crossover}``."""
-    gm, pm, wpc, wgc = control.margin(L)
+def control_margins(L: control.StateSpace, w_lo=1e-6, w_hi=1e3, n=4000) -> dict:
+    """python-control's ``margin`` of the same loop: ``{gain, phase_deg, w_gain_crossover, w_phase_crossover}``.
+
+    Taken on the loop's frequency response (``control.frd`` over ``[w_lo, w_hi]``, evaluated
+    from the state space): on the state space itself ``margin`` goes through the transfer
+    function's polynomials, which for the LQG loop (25 states on the dyno) puts the gain
+    crossover where ``|L| = 1.26`` (68.7° for 72.4°)."""
+    gm, pm, wpc, wgc = control.margin(control.frd(L, np.logspace(np.log10(w_lo), np.log10(w_hi), n)))
     return {"gain": _num(gm), "phase_deg": _num(pm), "w_gain_crossover": _num(wgc), "w_phase_crossover": _num(wpc)}
 
 
