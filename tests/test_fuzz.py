@@ -12,7 +12,6 @@ import contextlib
 import copy
 import io
 import json
-import math
 import shutil
 import tempfile
 from pathlib import Path
@@ -20,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.io
-from hypothesis import assume, strategies as st
+from hypothesis import strategies as st
 
 from _fuzz import fuzzed
 from tmscal.cli.main import run

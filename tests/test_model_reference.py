@@ -16,7 +16,7 @@ from tmscal.data.dataset import Channel, Dataset
 from tmscal.errors import ArtifactError, ConfigError, NotFoundError
 from tmscal.identify.sindy.model import SindyModel
 from tmscal.identify.splits import split_cases
-from tmscal.identify.sindy.terms import Library, polynomial, library
+from tmscal.identify.sindy.terms import polynomial, library
 from tmscal.models.artifacts import load_model
 from tmscal.models.reference import Box, ModelRef, resolve_model
 from tmscal.paths import repo_root

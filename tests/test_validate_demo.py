@@ -1,8 +1,6 @@
 """The trivial end-to-end: `tmscal validate recipes/demo-pi.toml` and its report."""
 
 import json
-import shutil
-from pathlib import Path
 
 import pytest
 

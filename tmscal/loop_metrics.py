@@ -32,7 +32,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import model_validator
 
 from tmscal.errors import ConfigError
 from tmscal.recipes import Section

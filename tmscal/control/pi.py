@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 
 from tmscal.control.base import ControlStep, Controller
 from tmscal.errors import ConfigError
