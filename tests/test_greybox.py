@@ -176,6 +176,7 @@ def test_engine_steady_fit_equals_a_direct_scipy_least_squares_with_covariance(s
 
 
 def test_engine_masses_from_the_transfer_matrix(transients, steady_points):
+    """(57)'s start, then the output error of the simulated (56): the true masses within 2 % on noise-free data."""
     th = {k: TRUE[k] for k in E.SS_PARAMS}
     recs = []
     for u, d, y in transients:
@@ -190,6 +191,15 @@ def test_engine_masses_from_the_transfer_matrix(transients, steady_points):
     # (56)'s coefficients of the true masses: the common denominator is the engine's characteristic polynomial
     A, B = E.state_space(th, [TRUE[k] for k in E.MASS_PARAMS], TRUE["C_c"], TRUE["C_o"], recs[0].W_c, recs[0].W_o)
     assert np.allclose(E.charpoly(A), np.poly(A), rtol=1e-10)
+    # the simulated (56) of the true coefficients is the record (what the output-error fit of the masses matches)
+    for r in recs:
+        sim_c, sim_o = E.simulate_outlets(E.tf_coefficients(*E.state_space(th, [TRUE[k] for k in E.MASS_PARAMS],
+                                                                            TRUE["C_c"], TRUE["C_o"], r.W_c, r.W_o)), r, 1.0)
+        assert np.max(np.abs(sim_c - r.T_out_c)) < 0.02 and np.max(np.abs(sim_o - r.T_out_o)) < 0.02
+    tau_c, tau_o = E.fluid_time_constants(th, [TRUE[k] for k in E.MASS_PARAMS], TRUE["C_c"], TRUE["C_o"], recs[0].W_c,
+                                          recs[0].W_o)
+    b2 = TRUE["hA_eng_c"] * (recs[0].W_c + D.W_EPS) ** 0.8 + TRUE["kA_eng_c"]
+    assert tau_c == pytest.approx(TRUE["m_eng_c"] / (recs[0].W_c + b2 / TRUE["C_c"]), rel=1e-3) and tau_c < 2.0 < tau_o
 
 
 def test_identifiability_names_near_dependent_pairs():

@@ -19,6 +19,10 @@ det(sI − A + B_j C_i) − D(s)``; through the filter ``1/(s+λ)⁴`` its coeff
 (4 + 2·4·4 = 36) enters a linear regression ``z = Φ·c`` (solved by least squares, per record).
 (57) then fits ``m_c, m_o, mC_eng1, mC_eng2`` by ``min ‖c − c(θ)‖`` in the regression's own
 metric ``ΦᵀΦ`` (so a poorly determined coefficient weighs little), i.e. ``min ‖Φ·c(θ) − z‖``.
+That is an equation error: the outlets' noise sits in ``Φ`` too and biases it (under the rig's
+0.2 K the masses run to their bounds), so the masses are then fitted by the output error of the
+simulated (56) (:func:`simulate_outlets`) from (57)'s estimate (from the recipe's start when
+(57) ends on a bound). On noise-free data both give the true masses.
 """
 
 from __future__ import annotations
@@ -27,8 +31,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy.signal import cont2discrete, lfilter
 
-from tmscal.identify.greybox.lsq import ParamFit, fit, intervals
+from tmscal.identify.greybox.lsq import ParamFit, fit
 from tmscal.plants import dyno as D
 from tmscal.signals.svf import burn_in, svf
 
@@ -178,6 +183,13 @@ def state_space(th_ss: dict, masses, C_c: float, C_o: float, W_c: float, W_o: fl
     return A, B
 
 
+def fluid_time_constants(th_ss: dict, masses, C_c: float, C_o: float, W_c: float, W_o: float) -> tuple[float, float]:
+    """Time constants (s) of the coolant and oil outlets inside the engine, ``m/(W + b/C)``, at
+    constant flows and a fixed block (the diagonal of :func:`state_space`'s ``A``)."""
+    A, _ = state_space(th_ss, masses, C_c, C_o, W_c, W_o)
+    return -1.0 / A[0, 0], -1.0 / A[1, 1]
+
+
 def charpoly(A: np.ndarray) -> np.ndarray:
     """Coefficients of ``det(sI − A)``, highest power first, by Faddeev–LeVerrier (exact arithmetic in
     the entries of ``A``: smooth in them, unlike the eigenvalues ``np.poly`` goes through)."""
@@ -223,9 +235,46 @@ def regression(r: EngineRecord, lam: float, dt: float) -> tuple[np.ndarray, np.n
     return np.vstack(rows), np.concatenate(z)
 
 
+def _discrete(num, den, dt: float, hold: str):
+    """``cont2discrete`` of one transfer function; a numerator with leading zeros (relative degree above
+    one) is exact, scipy's warning about it is not a finding."""
+    import warnings
+
+    from scipy.signal import BadCoefficients
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BadCoefficients)
+        return cont2discrete((num, den), dt, method=hold)
+
+
+def simulate_outlets(c: np.ndarray, r: EngineRecord, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The engine outlets of (56) with coefficients ``c`` driven by the record's inputs from rest (the
+    record's first sample), each input discretised exactly for its hold (inlets linear between
+    samples, heat rejections held)."""
+    den = np.r_[1.0, c[:4][::-1]]
+    inputs = ((r.T_in_c, "foh"), (r.T_in_o, "foh"), (r.Q1, "zoh"), (r.Q2, "zoh"))
+    out = []
+    for i, y0 in enumerate((r.T_out_c[0], r.T_out_o[0])):
+        y = np.full(len(r.T_out_c), y0)
+        for j, (u, hold) in enumerate(inputs):
+            num = c[4 + 16 * i + 4 * j : 4 + 16 * i + 4 * (j + 1)][::-1]  # highest power first
+            b, a, _ = _discrete(num, den, dt, hold)
+            y += lfilter(np.asarray(b).ravel(), a, u - u[0])
+        out.append(y)
+    return out[0], out[1]
+
+
 def fit_masses(records: list[EngineRecord], th_ss: dict, C_c: float, C_o: float, lam: float, dt: float,
                start: dict) -> tuple[ParamFit, list[np.ndarray]]:
-    """(57): the four masses, and each record's least-squares coefficients ``c`` (36,)."""
+    """The four masses: (57) from the filtered regression of (56), then the output error of the
+    simulated (56) from there.
+
+    (57) is an equation error: the outlets' noise sits in its regressors and biases it (under the
+    rig's 0.2 K the fluid masses run to their bounds); the output error ``‖Y − Ŷ(θ)‖`` of the
+    engine's outlets, driven by the measured inlets and the identified heat rejection, is not.
+    The intervals are the output error's. Returns the fit and each record's least-squares
+    coefficients ``c`` (36,) of (56).
+    """
     regs = [regression(r, lam, dt) for r in records]
     c_ls = [np.linalg.lstsq(Phi, z, rcond=None)[0] for Phi, z in regs]
     # ‖Φ c(θ) − z‖² = ‖R c(θ) − Qᵀz‖² + const (Φ = QR): (57) as ‖c(θ) − c_LS‖ in the metric ΦᵀΦ
@@ -234,22 +283,18 @@ def fit_masses(records: list[EngineRecord], th_ss: dict, C_c: float, C_o: float,
     def coeffs(q):
         return [tf_coefficients(*state_space(th_ss, q, C_c, C_o, r.W_c, r.W_o)) for r in records]
 
-    def residual(q):
+    def equation_error(q):
         return np.concatenate([R @ c - Qz for (R, Qz), c in zip(compact, coeffs(q))])
 
+    def output_error(q):
+        return np.concatenate([np.concatenate([a - r.T_out_c, b - r.T_out_o])
+                               for r, (a, b) in zip(records, (simulate_outlets(c, r, dt) for c, r in zip(coeffs(q), records)))])
+
     base = np.array([start[k] for k in MASS_PARAMS])
-    out = fit(residual, "3-point", [base], MASS_BOUNDS, [*MASS_PARAMS], ftol=1e-10, xtol=1e-10, gtol=1e-10)
-    if not out.success:  # a second start on the other side of the usual ratio of block to fluid
-        out = min(out, fit(residual, "3-point", [base * np.array([0.5, 0.5, 2.0, 2.0])], MASS_BOUNDS, [*MASS_PARAMS],
-                           ftol=1e-10, xtol=1e-10, gtol=1e-10), key=lambda f: f.cost)
-    if out.success or np.all(np.isfinite(out.value)):
-        # intervals from the full filtered equation errors (their count sets the degrees of freedom)
-        q = out.value
-        h = 1e-6 * np.abs(q)
-        dc = [(np.array(cp) - np.array(cm)) / (2 * hk)
-              for hk, cp, cm in ((h[k], coeffs(q + h[k] * e), coeffs(q - h[k] * e)) for k, e in enumerate(np.eye(4)))]
-        J = np.vstack([np.column_stack([Phi @ dc[k][i] for k in range(4)]) for i, (Phi, _) in enumerate(regs)])
-        r = np.concatenate([Phi @ c - z for (Phi, z), c in zip(regs, coeffs(q))])
-        out.covariance, out.ci95, out.sigma2, out.dof, out.identifiability = intervals(J, r, q, [*MASS_PARAMS])
-        out.residual, out.jacobian = r, J
-    return out, c_ls
+    eq = fit(equation_error, "3-point", [base], MASS_BOUNDS, [*MASS_PARAMS], ftol=1e-10, xtol=1e-10, gtol=1e-10)
+    lo, hi = (np.asarray(b, dtype=float) for b in MASS_BOUNDS)
+    inside = np.all(np.isfinite(eq.value)) and np.all((eq.value > lo * 1.001) & (eq.value < hi * 0.999))
+    oe = fit(output_error, "2-point", [eq.value if inside else base], MASS_BOUNDS, [*MASS_PARAMS], max_nfev=100,
+             ftol=1e-10, xtol=1e-10, gtol=1e-10)
+    oe.starts = 2
+    return oe, c_ls

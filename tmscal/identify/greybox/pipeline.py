@@ -43,6 +43,8 @@ from tmscal.progress import of
 
 FIXED = ("C_c", "C_o", "C_w")
 OUTLET_RANGE = (-30.0, 250.0)
+INLET_NOISE_K = 0.02
+"""Outlet noise (K) of the engine-mass fit above which a fluid too fast for the samples is warned of."""
 """degC: a free run whose simulated measured temperatures leave this range has diverged."""
 """Parameters never fitted: the fluids' specific heats."""
 
@@ -331,6 +333,17 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
             s.fit = f
             run.take(f, bounds=E.MASS_BOUNDS, start=start, step=s.name)
             s.findings = f.identifiability.findings()
+            W_c, W_o = (float(np.median([getattr(r, k) for r in recs])) for k in ("W_c", "W_o"))
+            sigma = float(np.sqrt(max(f.sigma2, 0.0)))
+            for fluid, mass, tau in zip(("coolant", "oil"), ("m_eng_c", "m_eng_o"), E.fluid_time_constants(
+                    th, [recipe.engine.start_masses[k] for k in E.MASS_PARAMS], C["C_c"], C["C_o"], W_c, W_o)):
+                if tau < 2 * dt and sigma > INLET_NOISE_K:
+                    msg = (f"engine masses: the {fluid}'s time constant in the engine (about {tau:.2g} s at the start "
+                           f"masses) is under two samples and the outlets' noise is {sigma:.2g} K: the measured inlet "
+                           f"that drives the simulated (56) carries that noise, which biases {mass} up and the block's "
+                           "heat capacity on that side down (their sum stays); the intervals take the inlet as exact")
+                    s.findings.append(msg)
+                    run.warn("engine_mass_inlet_noise", msg)
             s.detail = {"coefficients": [c.tolist() for c in c_ls]}
         advance(1)
 

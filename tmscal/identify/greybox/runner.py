@@ -21,6 +21,8 @@ PARAMETERS_SPEC = ArtifactSpec(
 
 INFORMATIONAL = {"refinement_not_converged"}
 """Warnings that leave the status ok when the refinement's result was still kept."""
+NOTICES = {"engine_mass_inlet_noise"}
+"""Warnings that never change the status (what the user gets is validated by the free runs)."""
 
 
 def pooled_rmse(res: GreyboxResult, channel: str) -> float | None:
@@ -113,7 +115,7 @@ def run_greybox(recipe: GreyboxRecipe, ctx):
     for code, message, params in res.warnings:
         covered = bool(params) and set(params) <= refined  # the joint refinement determined them after all
         kept = code in INFORMATIONAL and bool(refined)
-        ctx.warn(code, message + (" (then refined jointly)" if covered else ""), degrades=not (covered or kept))
+        ctx.warn(code, message + (" (then refined jointly)" if covered else ""), degrades=not (covered or kept or code in NOTICES))
     m = metrics(res)
     entry = None
     if ctx.artifacts is not None:
