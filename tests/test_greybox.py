@@ -69,6 +69,35 @@ def test_the_ua_over_c_invariance_is_detected_and_named(steady_points):
     assert "invariance: scaling hA_hot, kA_hot, hA_cold, kA_cold, C_hot, C_cold together" in inv.findings()[1]
 
 
+@pytest.mark.parametrize("l", ["c", "o"])
+def test_exchanger_masses_from_ideal_transients(transients, l):
+    """(18), (19) filtered, with the true conductances: both masses within 0.1 % on noise-free records."""
+    j, cw = (0, 3) if l == "c" else (1, 4)
+    recs = [X.TransientRecord(y[f"T_eng_out_{l}"], y[f"T_hex_{l}"], d[:, 2], y[f"T_cw_out_{l}"],
+                              (1 - u[:, j]) * TRUE[f"k_W_{l}"] * d[:, 0], d[:, cw]) for u, d, y in transients]
+    fits = X.fit_masses(recs, [TRUE[f"{k}_{l}"] for k in X.PARAMS], TRUE[f"C_{l}"], TRUE["C_w"], 0.05, 1.0)
+    for k, f in fits.items():
+        m, half = X.mass_and_interval(f)
+        assert m == pytest.approx(TRUE[f"{k}_{l}"], rel=1e-3) and 0 < half < 1e-3 * m, k
+
+
+def test_loop_steady_state_returns_to_the_true_parameters_from_a_perturbed_start(steady_points):
+    """The assembled model's equilibria fitted to noise-free steady points: the 21 steady-state
+    parameters back from ±5 % to 1e-6 (the noise-scaled prior vanishes without noise)."""
+    from tmscal.identify.greybox.loop import STEADY_PARAMS, fit_loop
+
+    u = np.array([p[0] for p in steady_points])
+    d = np.array([p[1] for p in steady_points])
+    y = np.array([[p[2][k] for k in D.TEMPERATURES] for p in steady_points])
+    x0 = np.array([D.steady_state(MODEL, ui, di) for ui, di in zip(u, d)])
+    rng = np.random.default_rng(1)
+    start = dict(TRUE) | {k: TRUE[k] * (1 + 0.05 * rng.uniform(-1, 1)) for k in STEADY_PARAMS}
+    f = fit_loop(start, list(STEADY_PARAMS), u, d, x0, y)
+    assert f.identifiability.rank == len(STEADY_PARAMS) and np.sqrt(np.mean(f.residual ** 2)) < 1e-6
+    for n, v in zip(f.names, f.value):
+        assert v == pytest.approx(TRUE[n], rel=1e-6), n
+
+
 def test_filtered_least_squares_on_a_case_solved_by_hand():
     """m·ẏ = f with y = a·t (so f = m·a): z = s/(s+λ)·y = a(1 − e^{−λt})/λ, φ = 1/(s+λ)·f = m·z, so 1/m exactly."""
     m, a, lam, dt = 3.0, 0.4, 0.2, 1.0
@@ -120,11 +149,14 @@ def test_heater_parameters_across_three_flows_and_the_one_flow_case(transients):
     assert one.identifiability.rank == 3 and H.distinct_flows([recs[0].W_ht] * 2) == 1
     (null,) = one.identifiability.null_directions
     assert {"hA_ht", "kA_ht"} <= set(null["parameters"])  # only H = hA·W^0.8 + kA is seen at one flow
+    # what the run warns of (heater_one_flow): one flow (within the spread), not three
+    w1 = [recs[0].W_ht, recs[0].W_ht * (1 + 0.5 * H.FLOW_SPREAD)]
+    assert "hA and kA cannot be told apart" in H.one_flow_warning("o", w1) and "heater o" in H.one_flow_warning("o", w1)
+    assert H.one_flow_warning("o", [r.W_ht for r in recs]) is None
 
 
 def _engine_data(points, noise=0.0, seed=0):
     rng = np.random.default_rng(seed)
-    u = np.array([p[0] for p in points])
     d = np.array([p[1] for p in points])
     col = lambda k: np.array([y[k] for _, _, y in points]) + noise * rng.standard_normal(len(points))  # noqa: E731
     return E.EngineSteady(TRUE["k_W_c"] * d[:, 0], TRUE["k_W_o"] * d[:, 0], col("T_eng_in_c"), col("T_eng_in_o"),
@@ -193,9 +225,15 @@ def test_engine_masses_from_the_transfer_matrix(transients, steady_points):
     assert np.allclose(E.charpoly(A), np.poly(A), rtol=1e-10)
     # the simulated (56) of the true coefficients is the record (what the output-error fit of the masses matches)
     for r in recs:
-        sim_c, sim_o = E.simulate_outlets(E.tf_coefficients(*E.state_space(th, [TRUE[k] for k in E.MASS_PARAMS],
-                                                                            TRUE["C_c"], TRUE["C_o"], r.W_c, r.W_o)), r, 1.0)
+        AB = E.state_space(th, [TRUE[k] for k in E.MASS_PARAMS], TRUE["C_c"], TRUE["C_o"], r.W_c, r.W_o)
+        sim_c, sim_o = E.simulate_outlets(*AB, r, 1.0)
         assert np.max(np.abs(sim_c - r.T_out_c)) < 0.02 and np.max(np.abs(sim_o - r.T_out_o)) < 0.02
+    # a record that does not start at rest (its first 300 s cut off): the initial state is solved for
+    r = recs[0]
+    cut = E.EngineRecord(*(v[300:] for v in (r.T_out_c, r.T_out_o, r.T_in_c, r.T_in_o, r.Q1, r.Q2)), r.W_c, r.W_o)
+    sim_c, sim_o = E.simulate_outlets(*E.state_space(th, [TRUE[k] for k in E.MASS_PARAMS], TRUE["C_c"], TRUE["C_o"],
+                                                     r.W_c, r.W_o), cut, 1.0)
+    assert np.max(np.abs(sim_c - cut.T_out_c)) < 0.02 and np.max(np.abs(sim_o - cut.T_out_o)) < 0.02
     tau_c, tau_o = E.fluid_time_constants(th, [TRUE[k] for k in E.MASS_PARAMS], TRUE["C_c"], TRUE["C_o"], recs[0].W_c,
                                           recs[0].W_o)
     b2 = TRUE["hA_eng_c"] * (recs[0].W_c + D.W_EPS) ** 0.8 + TRUE["kA_eng_c"]

@@ -247,21 +247,43 @@ def _discrete(num, den, dt: float, hold: str):
         return cont2discrete((num, den), dt, method=hold)
 
 
-def simulate_outlets(c: np.ndarray, r: EngineRecord, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """The engine outlets of (56) with coefficients ``c`` driven by the record's inputs from rest (the
-    record's first sample), each input discretised exactly for its hold (inlets linear between
-    samples, heat rejections held)."""
+def simulate_outlets(A: np.ndarray, B: np.ndarray, r: EngineRecord, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The engine outlets of (56) driven by the record's inputs, from the initial state that fits best.
+
+    The forced response is the transfer matrix's (coefficients :func:`tf_coefficients` of ``A``,
+    ``B``), each input discretised exactly for its hold (inlets linear between samples, heat
+    rejections held), about the equilibrium of the first sample's inputs. The record need not start
+    at rest: the initial state's deviation from that equilibrium (4 values) is solved by linear least
+    squares on its free response ``e^{At}``, as the joint refinement frees its blocks' initial
+    temperatures (``A`` is similar to a symmetric matrix: real eigenvalues).
+
+    Returns
+    -------
+    T_out_c, T_out_o : ndarray, shape (n,)
+    """
+    c = tf_coefficients(A, B)
     den = np.r_[1.0, c[:4][::-1]]
     inputs = ((r.T_in_c, "foh"), (r.T_in_o, "foh"), (r.Q1, "zoh"), (r.Q2, "zoh"))
-    out = []
-    for i, y0 in enumerate((r.T_out_c[0], r.T_out_o[0])):
-        y = np.full(len(r.T_out_c), y0)
+    u0 = np.array([u[0] for u, _ in inputs])
+    y_eq = -np.linalg.solve(A, B @ u0)[:2]
+    forced = []
+    for i in range(2):
+        y = np.full(len(r.T_out_c), y_eq[i])
         for j, (u, hold) in enumerate(inputs):
             num = c[4 + 16 * i + 4 * j : 4 + 16 * i + 4 * (j + 1)][::-1]  # highest power first
             b, a, _ = _discrete(num, den, dt, hold)
             y += lfilter(np.asarray(b).ravel(), a, u - u[0])
-        out.append(y)
-    return out[0], out[1]
+        forced.append(y)
+    lam, V = np.linalg.eig(A)
+    lam, V = lam.real, V.real
+    E = np.exp(np.outer(np.arange(len(r.T_out_c)) * dt, lam))  # (n, 4)
+    W = np.linalg.inv(V)
+    free = np.vstack([E @ (V[i][:, None] * W) for i in range(2)])  # (2n, 4): outlets per unit initial deviation
+    y = np.concatenate(forced)
+    dx0 = np.linalg.lstsq(free, np.concatenate([r.T_out_c, r.T_out_o]) - y, rcond=None)[0]
+    y = y + free @ dx0
+    n = len(r.T_out_c)
+    return y[:n], y[n:]
 
 
 def fit_masses(records: list[EngineRecord], th_ss: dict, C_c: float, C_o: float, lam: float, dt: float,
@@ -287,8 +309,11 @@ def fit_masses(records: list[EngineRecord], th_ss: dict, C_c: float, C_o: float,
         return np.concatenate([R @ c - Qz for (R, Qz), c in zip(compact, coeffs(q))])
 
     def output_error(q):
-        return np.concatenate([np.concatenate([a - r.T_out_c, b - r.T_out_o])
-                               for r, (a, b) in zip(records, (simulate_outlets(c, r, dt) for c, r in zip(coeffs(q), records)))])
+        out = []
+        for r in records:
+            a, b = simulate_outlets(*state_space(th_ss, q, C_c, C_o, r.W_c, r.W_o), r, dt)
+            out += [a - r.T_out_c, b - r.T_out_o]
+        return np.concatenate(out)
 
     base = np.array([start[k] for k in MASS_PARAMS])
     eq = fit(equation_error, "3-point", [base], MASS_BOUNDS, [*MASS_PARAMS], ftol=1e-10, xtol=1e-10, gtol=1e-10)

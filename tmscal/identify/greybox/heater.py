@@ -143,6 +143,14 @@ def distinct_flows(flows) -> int:
     return len(out)
 
 
+def one_flow_warning(loop: str, flows) -> str | None:
+    """What to tell the user when every record has the same heater flow (``None`` with two or more)."""
+    if distinct_flows(flows) >= 2:
+        return None
+    return (f"heater {loop}: every transient record has the same heater flow ({flows[0]:.3g} kg/s): hA and kA "
+            f"cannot be told apart, only H = hA·W^0.8 + kA at that flow; record three or more heater flows")
+
+
 def fit_parameters(fits: list[ParamFit], flows: list[float], C: float) -> ParamFit:
     """``hA_ht, kA_ht, m_fluid, mC_ht`` across flows from the per-flow coefficients."""
     weights = []

@@ -293,12 +293,11 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
                 n_flows = H.distinct_flows(flows)
                 s.detail = {"flows": flows, "per_flow": [p.to_dict() for p in per_flow], "n_flows": n_flows}
                 s.findings = f.identifiability.findings()
-                if n_flows < 2:
+                msg = H.one_flow_warning(l, flows)
+                if msg:
                     for k in ("hA_ht", "kA_ht"):
                         run.identifiable[f"{k}_{l}"] = False
                         run.ci95[f"{k}_{l}"] = float("inf")
-                    msg = (f"heater {l}: every transient record has the same heater flow ({flows[0]:.3g} kg/s): hA and kA "
-                           f"cannot be told apart, only H = hA·W^0.8 + kA at that flow; record three or more heater flows")
                     s.findings.append(msg)
                     run.warn("heater_one_flow", msg)
         advance(1)

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tmscal import metrics as MET
 from tmscal.data import store
 from tmscal.errors import ConfigError, DataError
 from tmscal.identify.estimate import Case, estimate
@@ -93,7 +92,6 @@ def _after_steps(fit: StructureFit, cases_test, max_lag_s: float, dt: float) -> 
     lags 0..``max_lag_s``. A first-order structure answers a flow change monotonically; a recording that
     first moves the other way (non-minimum phase) leaves an error that follows ``Δu`` within seconds."""
     lags = np.arange(0, int(round(max_lag_s / dt)) + 1)
-    num = np.zeros(lags.size)
     n_tot, e_all, du_all = 0, [], []
     for (t, y, ys), c in zip(fit.test, cases_test):
         e = ys - y
