@@ -39,6 +39,9 @@ def test_dyno_quick_recipe_identifies_validates_and_reports(tmp_path):
     m = s["metrics"]
     assert m["validation_rmse_coolant_K"] < 3.0 and m["validation_rmse_oil_K"] < 4.0
     assert m["n_steady_points"] >= 20 and m["steps"]["engine steady state"]["status"] == "ok"
+    # the coolant's fluid is too fast for 1 Hz samples of a noisy inlet: said, and it does not degrade the run
+    (notice,) = [w for w in s["warnings"] if w["code"] == "engine_mass_inlet_noise"]
+    assert "m_eng_c" in notice["message"] and notice["degrades"] is False
     p = m["parameters"]["kA_hot_c"]
     assert set(p) == {"value", "ci95", "true", "rel_error", "identifiable"} and p["true"] == 0.03
     # registered in the engine store, and the model reloads to the same parameters

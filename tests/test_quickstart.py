@@ -46,6 +46,8 @@ def test_the_shipped_default_tier_leaves_the_thesis_scale_recipes_to_full():
     full = [p.stem for p in plan(shipped_recipes(), full=True)]
     assert "bev-sindy-quick" in default and "bev-sindy" not in default and "bev-sindy-poly2" not in default
     assert {"bev-sindy", "bev-sindy-poly2"} <= set(full)
+    assert {"dyno-greybox-quick", "daisy-exchanger-greybox"} <= set(default) and "dyno-greybox" not in default
+    assert "dyno-greybox" in full and default.index("dyno-greybox-quick") < default.index("dyno-calibrate-quick")
 
 
 def test_every_shipped_ingested_dataset_is_a_quickstart_step(tmp_path):
