@@ -293,9 +293,12 @@ def fit_masses(records: list[EngineRecord], th_ss: dict, C_c: float, C_o: float,
 
     (57) is an equation error: the outlets' noise sits in its regressors and biases it (under the
     rig's 0.2 K the fluid masses run to their bounds); the output error ``‖Y − Ŷ(θ)‖`` of the
-    engine's outlets, driven by the measured inlets and the identified heat rejection, is not.
-    The intervals are the output error's. Returns the fit and each record's least-squares
-    coefficients ``c`` (36,) of (56).
+    engine's outlets (:func:`simulate_outlets`: driven by the measured inlets and the identified
+    heat rejection, each record's initial state free) is not biased by the outlets' noise. The
+    measured inlets' noise still biases a fluid whose time constant is under about two samples
+    (its mass up, the block's heat capacity down; the pipeline warns ``engine_mass_inlet_noise``).
+    The intervals are the output error's, the inlets taken as exact. Returns the fit (``starts``
+    counts both fits) and each record's least-squares coefficients ``c`` (36,) of (56).
     """
     regs = [regression(r, lam, dt) for r in records]
     c_ls = [np.linalg.lstsq(Phi, z, rcond=None)[0] for Phi, z in regs]
