@@ -279,18 +279,18 @@ def build_modes(ms: factory.ModelSpec, plant: Model, *, out_root="reports", stor
         x_lo, x_hi = np.full(m.nx, -np.inf), np.full(m.nx, np.inf)
         note = "the plant's input box"
         if ms.bounds == "trusted" and res.trusted is not None:
-            box = res.trusted.box.widened(ms.margin)
+            box, sbox = res.trusted.box.widened(ms.margin), res.trusted.box.widened(ms.state_margin)
             for i, n in enumerate(m.input_names):
                 b = box.get(n)
                 if b is not None:
                     u_lo[i], u_hi[i] = max(u_lo[i], b[0]), min(u_hi[i], b[1])
             for i, n in enumerate(m.state_names):
-                b = box.get(n)
+                b = sbox.get(n)
                 if b is not None:
                     x_lo[i], x_hi[i] = b
             note = (f"inputs: the plant's box ∩ the training data's (configuration {conf or 'all'}) widened by "
-                    f"{ms.margin:.0%} of its width; states: that box, soft")
-        elif ms.bounds == "trusted":
+                    f"{ms.margin:.0%} of its width; states: the training box widened by {ms.state_margin:.0%}")
+        elif ms.bounds == "trusted" and res.source != "plant":
             setup.notes.append(f"model {m.name!r}: no trusted range known ({'; '.join(res.notes)}); its declared bounds are used")
         for n, (a, b) in ms.u_bounds.items():
             if n not in m.input_names:

@@ -20,7 +20,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -56,6 +56,7 @@ class Recipe(Section):
     description: str = ""
     channels: ChannelRoles = Field(default_factory=ChannelRoles)
     acceptance: dict[str, str] = Field(default_factory=dict)
+    quickstart: Literal["default", "full", "skip"] = "default"
 
     # set by load_recipe, not by the file
     name: str = Field(default="", exclude=True)

@@ -31,8 +31,11 @@ class ModelSpec(Section):
 
     ``configuration`` may list several of a run's per-configuration models: each becomes a mode
     of a predictive controller (:mod:`tmscal.control.predictive`). ``bounds = "trusted"`` bounds
-    each mode's inputs (hard) and states (soft) to its training data's box widened by ``margin``
-    (a share of the box's width) and intersected with the plant's input box; ``"full"`` uses the
+    each mode's inputs to its training data's box widened by ``margin`` (a share of the box's
+    width) and intersected with the plant's input box, and its states to that box widened by
+    ``state_margin``: wide, since a state bound is there to stop a plan that exploits the model far
+    from its data (a coolant node planned below the evaporator), not to constrain a closed loop
+    whose state may leave the data's box for reasons no input can undo. ``"full"`` uses the
     plant's input box and no state bounds. ``u_bounds`` narrows inputs further.
     """
 
@@ -45,6 +48,7 @@ class ModelSpec(Section):
     derived: dict[str, DerivedOutput] = Field(default_factory=dict)
     bounds: Literal["trusted", "full"] = "trusted"
     margin: float = Field(default=0.1, ge=0)
+    state_margin: float = Field(default=0.5, ge=0)
     u_bounds: dict[str, tuple[float, float]] = Field(default_factory=dict)
 
 
@@ -99,8 +103,8 @@ class PredictiveSpec(ControllerSpec):
     estimator: Literal["measured", "ekf", "plant"] = "measured"
     ekf: EstimatorSpec = Field(default_factory=EstimatorSpec)
     switch_margin: float = Field(default=0.01, ge=0)
+    mode_check_s: float = Field(default=0.0, ge=0, description="solve the other modes every this many s (0: every sample)")
     limits: dict[str, tuple[float | None, float | None]] = Field(default_factory=dict)
-    slack_weight: tuple[float, float] = (100.0, 1000.0)
     move_weight: float | dict[str, float] = 1.0
 
 
@@ -116,6 +120,7 @@ class ErrorSpec(Section):
 
 class MPCSpec(PredictiveSpec):
     type: Literal["mpc"]
+    slack_weight: tuple[float, float] = (100.0, 1000.0)
     prediction_steps: int = Field(default=50, ge=1)
     control_steps: int = Field(default=15, ge=1)
     rate_limits: dict[str, float] = Field(default_factory=dict)
@@ -134,6 +139,7 @@ class NMPCSpec(PredictiveSpec):
     terminal_s: float = Field(default=0.0, ge=0)
     substeps: int | None = Field(default=None, ge=1)
     ipopt: dict = Field(default_factory=dict)
+    ipopt_warm: dict = Field(default_factory=dict)
     rti: bool = False
     rti_iterations: int = Field(default=3, ge=1)
     jit: bool | Literal["auto"] = "auto"
@@ -169,7 +175,7 @@ def _thermostat(name, spec: ThermostatSpec, objective, modes):
 
 def _common(spec: PredictiveSpec) -> dict:
     return dict(preview=spec.preview, estimator=spec.estimator, estimator_options=spec.ekf.model_dump(),
-                switch_margin=spec.switch_margin, name=None)
+                switch_margin=spec.switch_margin, mode_check_s=spec.mode_check_s, name=None)
 
 
 def _mpc(name, spec: MPCSpec, objective, modes):
@@ -188,7 +194,7 @@ def _nmpc(name, spec: NMPCSpec, objective, modes):
     from tmscal.control.nmpc import NMPC
 
     c = NMPC(objective, spec.horizon_s, spec.intervals, modes, move_weight=spec.move_weight, terminal_s=spec.terminal_s,
-             limits=spec.limits, slack_weight=spec.slack_weight, substeps=spec.substeps, ipopt=spec.ipopt, rti=spec.rti,
+             limits=spec.limits, substeps=spec.substeps, ipopt=spec.ipopt, ipopt_warm=spec.ipopt_warm, rti=spec.rti,
              rti_iterations=spec.rti_iterations, jit=spec.jit, **_common(spec))
     c.name = name
     return c

@@ -300,9 +300,11 @@ class MPC(PredictiveController):
                  limits: dict | None = None, slack_weight=(100.0, 1000.0), discretisation: str = "zoh",
                  relinearise_s: float = 0.0, qp_solver: str = "daqp", qp_settings: dict | None = None,
                  input_scale: dict | None = None, terminal_s: float = 0.0, preview: bool = True, estimator: str = "measured",
-                 estimator_options: dict | None = None, switch_margin: float = 0.01, name: str | None = None):
+                 estimator_options: dict | None = None, switch_margin: float = 0.01, mode_check_s: float = 0.0,
+                 name: str | None = None):
         super().__init__(objective, int(prediction_steps), modes, preview=preview, estimator=estimator,
-                         estimator_options=estimator_options, switch_margin=switch_margin)
+                         estimator_options=estimator_options, switch_margin=switch_margin,
+                         mode_check_s=mode_check_s)
         self.prediction_steps = int(prediction_steps)
         self.control_steps = int(control_steps)
         self.errors = list(errors or [])

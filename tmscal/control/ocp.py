@@ -89,6 +89,14 @@ class Cost:
         Input name -> weight ``m_i`` of ``((u_k − u_{k−1})/s_i)²`` per interval.
     scale : dict of str to float
         Input name -> ``s_i`` (its full range); inputs not named use the OCP's bounds' range.
+    energy : dict of str to float
+        Output name -> price ``p_j`` of ``y_j`` per second: an output that is a power (kW) priced per
+        kJ, so that what the actuators cost is what the model says they draw (e.g. a chiller's
+        compressor power), integrated over time like the tracking.
+    terminal_s : float
+        The tracking error at the horizon's end weighs as if held ``terminal_s`` more seconds (a
+        tail after the horizon, for a receding-horizon controller whose horizon is short against the
+        plant's time constants); 0: none.
     """
 
     track: dict[str, float] = field(default_factory=lambda: {"T_1": 1.0})
@@ -96,16 +104,20 @@ class Cost:
     effort_exponent: float = 3.0
     moves: dict[str, float] = field(default_factory=dict)
     scale: dict[str, float] = field(default_factory=dict)
+    energy: dict[str, float] = field(default_factory=dict)
+    terminal_s: float = 0.0
 
     def check(self, model: Model) -> None:
         for what, names, known in (("track", self.track, model.output_names), ("effort", self.effort, model.input_names),
-                                   ("moves", self.moves, model.input_names)):
+                                   ("moves", self.moves, model.input_names), ("energy", self.energy, model.output_names)):
             bad = [n for n in names if n not in known]
             if bad:
-                raise ConfigError(f"cost.{what}: {bad} are not {'outputs' if what == 'track' else 'inputs'} of model "
-                                  f"{model.name!r} ({', '.join(known)})")
+                raise ConfigError(f"cost.{what}: {bad} are not {'outputs' if what in ('track', 'energy') else 'inputs'} "
+                                  f"of model {model.name!r} ({', '.join(known)})")
         if not self.track:
             raise ConfigError("cost.track names no output to track")
+        if not (np.isfinite(self.terminal_s) and self.terminal_s >= 0):
+            raise ConfigError(f"cost.terminal_s must be >= 0, got {self.terminal_s}")
 
     def input_scale(self, model: Model, u_lo, u_hi) -> np.ndarray:
         """``s_i`` per input, shape (n_u,)."""
@@ -129,8 +141,14 @@ def cost_weights(cost: Cost, model: Model):
     return w, idx, e, m
 
 
-def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s) -> dict:
-    """The objective's terms ``{tracking, effort, moves, total}`` of a trajectory.
+def energy_weights(cost: Cost, model: Model):
+    """``(p (n_e,), energy_index (n_e,))``: the prices of :attr:`Cost.energy` and their outputs."""
+    return (np.array(list(cost.energy.values()), dtype=float),
+            np.array([model.output_names.index(n) for n in cost.energy], dtype=int))
+
+
+def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s, y_energy=None) -> dict:
+    """The objective's terms ``{tracking, effort, moves, energy, terminal, total}`` of a trajectory.
 
     Parameters
     ----------
@@ -145,14 +163,20 @@ def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s)
     u_prev : array_like, shape (n_u,)
     s : array_like, shape (n_u,)
         Each input's scale (:meth:`Cost.input_scale`).
+    y_energy : array_like, shape (N, n_e), optional
+        The priced outputs (:attr:`Cost.energy` order) at the end of each interval.
     """
     w, _, e, m = cost_weights(cost, model)
     y_track, u, r = (np.asarray(a, dtype=float) for a in (y_track, u, r))
     tracking = float(dt * np.sum(w * (y_track - r) ** 2))
+    terminal = float(cost.terminal_s * np.sum(w * (y_track[-1] - r[-1]) ** 2)) if len(y_track) else 0.0
     effort = float(dt * np.sum(e * np.abs(u / s) ** cost.effort_exponent))
     du = np.diff(np.vstack([np.asarray(u_prev, dtype=float)[None, :], u]), axis=0) / s
     moves = float(np.sum(m * du**2))
-    return {"tracking": tracking, "effort": effort, "moves": moves, "total": tracking + effort + moves}
+    p, _ = energy_weights(cost, model)
+    energy = float(dt * np.sum(p * np.asarray(y_energy, dtype=float))) if y_energy is not None and p.size else 0.0
+    return {"tracking": tracking, "effort": effort, "moves": moves, "energy": energy, "terminal": terminal,
+            "total": tracking + effort + moves + energy + terminal}
 
 
 @dataclass
@@ -296,6 +320,7 @@ class WarmStart:
         ``steps`` nodes earlier, the last interval's are repeated at the end."""
         nb, N = ocp.nx + ocp.nu, ocp.N
         ng_k = ocp.nx + ocp.n_yc
+        steps = min(int(steps), N)  # older than the horizon: every node is the last one's
 
         def shift_blocks(v, head, width, tail):
             blocks = v[head : head + N * width].reshape(N, width)
@@ -396,6 +421,8 @@ class OCP:
         differentiation of the whole NLP.
     options : dict, optional
         IPOPT options over :data:`IPOPT_DEFAULTS`.
+    warm_options : dict, optional
+        IPOPT options of a warm-started solve over :data:`WARM_START_OPTIONS` (and ``options``).
     jit : bool
         Compile the per-interval functions to C, cached on disk (:mod:`tmscal.models.compiled`; about
         13x faster to evaluate, tens of seconds to compile the first time); without a compiler they
@@ -411,7 +438,8 @@ class OCP:
 
     def __init__(self, model: Model, *, horizon: float, intervals: int, cost: Cost, bounds: Bounds,
                  substeps: int | None = None, substep_points=None, scale: bool = True,
-                 derivatives: str = "assembled", options: dict | None = None, jit: bool = False,
+                 derivatives: str = "assembled", options: dict | None = None, warm_options: dict | None = None,
+                 jit: bool = False,
                  jit_flags=DEFAULT_FLAGS):
         t0 = time.perf_counter()
         if not (horizon > 0 and int(intervals) >= 1):
@@ -433,7 +461,9 @@ class OCP:
                                                 f"M = {int(substeps)} given (Δt = {self.dt:g} s)")
         self.M = self.substep_choice.substeps
         self.options = {**IPOPT_DEFAULTS, **(options or {})}
+        self.warm_options = {**WARM_START_OPTIONS, **(warm_options or {})}
         self.track_w, self.track_idx, self.effort_w, self.move_w = cost_weights(cost, model)
+        self.energy_p, self.energy_idx = energy_weights(cost, model)
         self.n_r = len(self.track_idx)
         self.s_u = cost.input_scale(model, bounds.u_lo, bounds.u_hi)
         self._set_scaling()
@@ -464,24 +494,24 @@ class OCP:
         """What the per-interval functions take besides ``v`` and ``q``: step, scaling, weights
         (inputs, not constants, so one compiled function serves every horizon, bound and weight)."""
         return np.concatenate([[self.dt, 1.0 / self.T], self.x_off, self.x_sc, self.u_off,
-                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u])
+                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.energy_p])
 
     def _interval_functions(self) -> dict:
         """Per-interval SX functions of ``v = [xs_k; us_k; xs_{k+1}]``, ``q = [d_k; r_k]`` and the
         constants: ``F -> ([c; yc], L)``, ``J = d[c; yc]/dv``, ``G = dL/dv``, ``H = triu ∇²(σL + λ·[c; yc])``."""
         m, nx, nu, nd, nyc, nr = self.model, self.nx, self.nu, self.nd, self.n_yc, self.n_r
         v = ca.SX.sym("v", 2 * nx + nu)
-        q = ca.SX.sym("q", nd + nr)
+        q = ca.SX.sym("q", nd + nr + 1)
         k = ca.SX.sym("k", len(self._constants()))
         parts, i = {}, 0
         for name, n in (("dt", 1), ("invT", 1), ("x_off", nx), ("x_sc", nx), ("u_off", nu), ("u_sc", nu),
-                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu)):
+                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(self.energy_idx))):
             parts[name], i = k[i : i + n], i + n
         xs, us, xn_s = v[:nx], v[nx : nx + nu], v[nx + nu :]
         x = parts["x_off"] + parts["x_sc"] * xs
         u = parts["u_off"] + parts["u_sc"] * us
         xn = parts["x_off"] + parts["x_sc"] * xn_s
-        d, r = q[:nd], q[nd:]
+        d, r, omega = q[:nd], q[nd : nd + nr], q[nd + nr]  # omega: the tracking's weight multiplier (terminal tail)
         p = ca.DM(m.p)
         h = parts["dt"] / self.M
         xe = x
@@ -495,7 +525,9 @@ class OCP:
         y = m.h(xn, u, d, p)
         yc = (y[self.yc_idx.tolist()] - parts["y_off"]) / parts["y_sc"] if nyc else ca.SX(0, 1)
         err = y[self.track_idx.tolist()] - r
-        L = parts["dt"] * ca.dot(parts["w"], err**2)
+        L = parts["dt"] * omega * ca.dot(parts["w"], err**2)
+        if self.energy_idx.size:
+            L += parts["dt"] * ca.dot(parts["p"], y[self.energy_idx.tolist()])
         if np.any(self.effort_w):
             L += parts["dt"] * ca.dot(parts["e"], ca.constpow(ca.fabs(u / parts["s"]), float(self.cost.effort_exponent)))
         L = L * parts["invT"]
@@ -549,7 +581,9 @@ class OCP:
         V = ca.vertcat(Z, Xnext)
         D = ca.reshape(P[nx : nx + N * nd], nd, N)
         R = ca.reshape(P[nx + N * nd : nx + N * nd + N * nr], nr, N)
-        return V, ca.vertcat(D, R)
+        omega = np.ones((1, N))
+        omega[0, -1] += self.cost.terminal_s / self.dt  # the terminal tail weighs the last interval's tracking
+        return V, ca.vertcat(D, R, ca.DM(omega))
 
     def _move_cost(self, w, P):
         """``Σ_i m_i Σ_k ((u_k − u_{k−1})/s_i)² / T`` in the scaled variables."""
@@ -626,7 +660,7 @@ class OCP:
     def solver(self, warm: bool = False) -> ca.Function:
         """The IPOPT solver (built on first use; a second one with warm-start options)."""
         if warm not in self._solvers:
-            ipopt = {**self.options, **(WARM_START_OPTIONS if warm else {})}
+            ipopt = {**self.options, **(self.warm_options if warm else {})}
             opts = {"ipopt": ipopt, "print_time": False, "error_on_fail": False, "calc_lam_p": False, **self._custom}
             self._solvers[warm] = ca.nlpsol(f"ocp{'_warm' if warm else ''}", "ipopt", self._nlp, opts)
         return self._solvers[warm]
@@ -759,8 +793,10 @@ class OCP:
         lam_blocks = lam_g[self.nx :].reshape(self.N, self.ng_k)
         g = np.asarray(sol["g"]).reshape(-1)
         cont = g[self.nx :].reshape(self.N, self.ng_k)[:, : self.nx] * self.x_sc
-        terms = evaluate_cost(self.cost, self.model, self.dt, Y[1:, self.track_idx], U, r, u_prev, self.s_u) if ok else \
-            {"tracking": math.nan, "effort": math.nan, "moves": math.nan, "total": math.nan}
+        terms = evaluate_cost(self.cost, self.model, self.dt, Y[1:, self.track_idx], U, r, u_prev, self.s_u,
+                              Y[1:, self.energy_idx]) if ok else \
+            {"tracking": math.nan, "effort": math.nan, "moves": math.nan, "energy": math.nan, "terminal": math.nan,
+             "total": math.nan}
         iters = int(stats.get("iter_count", 0))
         return OCPResult(
             success=status in IPOPT_SUCCESS, status=status, iterations=iters, wall_s=wall,
@@ -777,7 +813,7 @@ class OCP:
                 "substeps_reason": self.substep_choice.reason, "n_w": self.n_w, "n_g": self.n_g,
                 "n_path_constraints": self.n_yc * self.N, "scaled": self.scaled, "derivatives": self.derivatives,
                 "compiled": self.compile_report.to_dict() if self.compile_report else None,
-                "ipopt": dict(self.options), "build_s": self.build_s}
+                "ipopt": dict(self.options), "ipopt_warm": {**self.options, **self.warm_options}, "build_s": self.build_s}
 
 
 # --- helpers ---------------------------------------------------------------------------------

@@ -5,8 +5,10 @@ move. This base does everything around the optimisation:
 
 - **Modes.** One or more prediction models, each with the box of inputs and states it can be
   trusted in (:class:`Mode`; an identified model selected per configuration gives one mode per
-  configuration). Each step every mode is solved and the plan of least objective acts; leaving
-  the current mode needs a gain of ``switch_margin`` (relative), so near-ties do not chatter.
+  configuration). Every ``mode_check_s`` seconds (and whenever the current mode's solve fails)
+  every mode is solved and the plan of least objective acts; in between only the current mode is
+  solved. Leaving the current mode needs a gain of ``switch_margin`` (relative), so near-ties do
+  not chatter.
 - **Estimation.** Per mode a :class:`~tmscal.control.estimate.StateEstimator`, corrected from
   each measurement and advanced with the input the plant really got.
 - **Preview.** The disturbances and references over the horizon come from the observation
@@ -44,8 +46,8 @@ class Mode:
     u_lower, u_upper : ndarray, shape (n_u,)
         Input bounds, hard, model input order.
     x_lower, x_upper : ndarray, shape (n_x,)
-        State bounds (``±inf`` where none), soft: enforced through a slack, since the measured
-        state may itself lie outside.
+        State bounds (``±inf`` where none). The NMPC bounds its planned states by them, relaxed to
+        admit the state estimate; the MPC uses them only to choose its linearisation point.
     note : str
         Where the bounds come from.
     """
@@ -102,11 +104,13 @@ class PredictiveController(Controller):
         ``process_std``, ``measurement_std`` for the EKF.
     switch_margin : float
         Relative objective gain needed to leave the current mode.
+    mode_check_s : float
+        How often the other modes are solved too (s; 0: every sample).
     """
 
     def __init__(self, objective: Objective, horizon_steps: int, modes: list[Mode] | None = None, *,
                  preview: bool = True, estimator: str = "measured", estimator_options: dict | None = None,
-                 switch_margin: float = 0.01):
+                 switch_margin: float = 0.01, mode_check_s: float = 0.0):
         self.objective = objective
         self.horizon_steps = int(horizon_steps)
         self.modes = modes
@@ -114,6 +118,7 @@ class PredictiveController(Controller):
         self.estimator = estimator
         self.estimator_options = dict(estimator_options or {})
         self.switch_margin = float(switch_margin)
+        self.mode_check_s = float(mode_check_s)
 
     @property
     def preview_steps(self) -> int:
@@ -147,6 +152,7 @@ class PredictiveController(Controller):
                 if np.shape(arr) != (n,):
                     raise ConfigError(f"{self.name}: mode {mode.name!r} {what} has shape {np.shape(arr)}, expected ({n},)")
         self.current_ = 0
+        self.checked_k_ = None
         self.plan_: Plan | None = None
         self.mode_counts_ = [Counter() for _ in self.modes_]
         self.mode_steps_ = Counter()
@@ -190,14 +196,26 @@ class PredictiveController(Controller):
 
     def step(self, obs: Observation) -> ControlStep:
         t0 = time.perf_counter()
-        outcomes = []
+        every = max(1, int(round(self.mode_check_s / self.dt_))) if self.mode_check_s > 0 else 1
+        check = self.checked_k_ is None or obs.k - self.checked_k_ >= every
+        outcomes = {}
         for i, est in enumerate(self.estimators_):
-            x0 = est.update(obs, self.u_last_)
-            d = est.d_of(obs.d_preview)
-            plan, value, res = self.solve(i, x0, d, obs.r_preview, est.u_of(self.u_last_), obs.k)
+            est.update(obs, self.u_last_)
+
+        def run(i):
+            est = self.estimators_[i]
+            plan, value, res = self.solve(i, est.x_.copy(), est.d_of(obs.d_preview), obs.r_preview, est.u_of(self.u_last_), obs.k)
             self.mode_counts_[i][res.status] += 1
-            outcomes.append((plan, value, res))
-        ok = [i for i, (_, v, res) in enumerate(outcomes) if res.success and np.isfinite(v)]
+            outcomes[i] = (plan, value, res)
+
+        run(self.current_)
+        if check or not self._good(outcomes[self.current_]):
+            for i in range(len(self.modes_)):
+                if i not in outcomes:
+                    run(i)
+            self.checked_k_ = obs.k
+        ok = [i for i, o in outcomes.items() if self._good(o)]
+        chosen = self.current_
         if ok:
             best = min(ok, key=lambda i: outcomes[i][1])
             if self.current_ in ok and best != self.current_:
@@ -205,10 +223,8 @@ class PredictiveController(Controller):
                 if not new < cur - self.switch_margin * abs(cur):
                     best = self.current_
             chosen = best
-        else:
-            chosen = self.current_
         plan, value, res = outcomes[chosen]
-        iterations = sum(o[2].iterations for o in outcomes)
+        iterations = sum(o[2].iterations for o in outcomes.values())
         wall = time.perf_counter() - t0
         if ok:
             self.current_ = chosen
@@ -217,6 +233,11 @@ class PredictiveController(Controller):
             u = self._to_plant(plan[0], chosen)
             return ControlStep(u, SolveResult(res.success, res.status, iterations, wall, res.message))
         return ControlStep(self.u_last_.copy(), SolveResult(False, res.status, iterations, wall, res.message))
+
+    @staticmethod
+    def _good(outcome) -> bool:
+        plan, value, res = outcome
+        return bool(res.success and np.isfinite(value) and len(plan))
 
     def _to_plant(self, u_model: np.ndarray, mode: int) -> np.ndarray:
         u = self.u_last_.copy()
@@ -243,6 +264,7 @@ class PredictiveController(Controller):
             "objective": {"track": dict(self.objective.track), "energy": dict(self.objective.energy)},
             "modes": [m.to_dict() for m in getattr(self, "modes_", self.modes or [])],
             "switch_margin": self.switch_margin,
+            "mode_check_s": self.mode_check_s,
             "mode_solves": {m.name: dict(c) for m, c in zip(getattr(self, "modes_", []), getattr(self, "mode_counts_", []))},
             "mode_steps": dict(getattr(self, "mode_steps_", {})),
         }

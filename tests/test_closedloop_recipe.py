@@ -1,0 +1,156 @@
+"""kind = "closed_loop": several controllers × conditions through `tmscal validate`, metrics, warnings."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tmscal.cli.main import run as main
+from tmscal.errors import ConfigError
+from tmscal.recipes import load_recipe
+
+RECIPE = """
+kind = "closed_loop"
+seed = 3
+compare = ["thermostat"]
+
+[plant]
+name = "thermal_mass"
+x0 = { T = 30.0 }
+u0 = { V = 0.0 }
+
+[cycle]
+kind = "schedule"
+duration_s = 300
+dt = 1.0
+disturbances = { Q = [[0, 10.0], [150, 16.0]], T_cool = 30.0, T_amb = 25.0 }
+
+[references]
+T = [[0, 60.0], [200, 55.0]]
+
+[conditions.nominal]
+
+[conditions.heavy]
+cycle = { disturbances = { Q = 18.0, T_cool = 30.0, T_amb = 25.0 } }
+x0 = { T = 50.0 }
+
+[model]
+plant = "thermal_mass"
+
+[cost]
+track = { T = 1.0 }
+
+[noise]
+T = 0.05
+
+[controllers.pi]
+type = "pi"
+output = "T"
+input = "V"
+kp = 0.15
+ti = 60.0
+direction = "cooling"
+
+[controllers.thermostat]
+type = "thermostat"
+switches = [{ input = "V", signal = "T", on = 61.0, off = 59.0, why = "a two-point valve around 60 degC" }]
+
+[controllers.mpc]
+type = "mpc"
+prediction_steps = 30
+control_steps = 5
+move_weight = 0.1
+relinearise_s = 5    # the valve has no effect where T = T_cool: a held linearisation there would never act
+
+[controllers.nmpc]
+type = "nmpc"
+horizon_s = 20
+intervals = 10
+move_weight = 0.1
+jit = false
+
+[metrics.rmse_T]
+kind = "rmse"
+output = "T"
+
+[metrics.rmse_after_warmup]
+kind = "rmse"
+output = "T"
+from_s = 150
+
+[metrics.s_above_62]
+kind = "time_above"
+output = "T"
+limit = 62.0
+from_s = 60
+
+[metrics.valve_travel]
+kind = "sum_abs_du"
+input = "V"
+
+[acceptance]
+"controllers.nmpc.nominal.n_failed" = "== 0"
+"""
+
+
+@pytest.fixture(scope="module")
+def run_(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cl")
+    path = root / "cl-demo.toml"
+    path.write_text(RECIPE)
+    code = main(["validate", str(path), "--out", str(root / "runs"), "--quiet", "--jobs", "2"])
+    return code, json.loads((root / "runs" / "cl-demo" / "latest" / "summary.json").read_text()), root
+
+
+def test_every_controller_runs_every_condition_with_its_metrics(run_):
+    code, s, _ = run_
+    assert code == 0 and s["status"] == "ok", s["message"]
+    ctrls = s["metrics"]["controllers"]
+    assert set(ctrls) == {"pi", "thermostat", "mpc", "nmpc"}
+    for name, by_cond in ctrls.items():
+        assert set(by_cond) == {"nominal", "heavy"}
+        for m in by_cond.values():
+            assert m["loop_status"] == "ok" and m["n_steps"] == 301 and m["n_failed"] == 0
+            assert sum(m["status_counts"].values()) == 301
+            assert m["solve_ms_p99"] >= m["solve_ms_median"] > 0
+            assert m["cost"] == pytest.approx(m["cost_tracking"] + m["cost_energy"])
+            assert {"rmse_T", "s_above_62", "valve_travel"} <= set(m)
+    assert ctrls["nmpc"]["nominal"]["status_counts"] == {"Solve_Succeeded": 301}
+    assert ctrls["mpc"]["heavy"]["status_counts"] == {"solved": 301}
+    # once warm (the valve only cools: nobody heats faster), model-based control tracks far better than the two-point valve
+    two_point = ctrls["thermostat"]["nominal"]["rmse_after_warmup"]
+    assert ctrls["pi"]["nominal"]["rmse_after_warmup"] < two_point
+    for c in ("mpc", "nmpc"):
+        assert ctrls[c]["nominal"]["rmse_after_warmup"] < 0.5 * two_point, c
+    comp = s["metrics"]["comparison"]["nominal"]["nmpc"]
+    assert comp["cost_ratio_thermostat"] == pytest.approx(ctrls["nmpc"]["nominal"]["cost"] / ctrls["thermostat"]["nominal"]["cost"])
+    assert comp["rmse_T_minus_thermostat"] < 0
+
+
+def test_loops_are_saved_and_reproducible_whatever_the_jobs(run_, tmp_path):
+    _, s, root = run_
+    arrays = np.load(root / "runs" / "cl-demo" / "latest" / "artifacts" / "loops.npz")
+    assert arrays["nmpc__heavy__y__T"].shape == (301,)
+    path = root / "cl-demo.toml"
+    assert main(["validate", str(path), "--out", str(tmp_path), "--quiet", "--set", "controllers={pi = " +
+                 '{type = "pi", output = "T", input = "V", kp = 0.15, ti = 60.0, direction = "cooling"}}',
+                 "--set", "compare=[]", "--set", "acceptance={}"]) == 0
+    again = json.loads((tmp_path / "cl-demo" / "latest" / "summary.json").read_text())["metrics"]["controllers"]["pi"]
+    for cond in ("nominal", "heavy"):
+        assert again[cond]["rmse_T"] == s["metrics"]["controllers"]["pi"][cond]["rmse_T"]  # serial = 2 jobs, to the bit
+
+
+def test_bad_controller_tables_are_config_errors(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(RECIPE.replace('type = "thermostat"', 'type = "bang_bang"'))
+    with pytest.raises(ConfigError, match="controllers.thermostat: type 'bang_bang' is not one of pi, thermostat, mpc, nmpc"):
+        load_recipe(p, "validate")
+    p.write_text(RECIPE.replace("prediction_steps = 30", "prediction_steps = 30\nhorizon = 4"))
+    with pytest.raises(ConfigError, match="horizon"):
+        load_recipe(p, "validate")
+
+
+def test_a_cost_on_an_output_the_model_lacks_is_an_error_naming_it(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(RECIPE.replace("track = { T = 1.0 }", "track = { T = 1.0 }\nenergy = { P_pump = 1.0 }"))
+    assert main(["validate", str(p), "--out", str(tmp_path), "--quiet"]) == 2

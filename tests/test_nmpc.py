@@ -1,0 +1,122 @@
+"""NMPC on the OCP core: a known optimal trajectory, the warm start, a forced IPOPT failure."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from tmscal.closedloop import Cycle, run_closed_loop
+from tmscal.control.base import LoopSignals, Observation
+from tmscal.control.nmpc import NMPC
+from tmscal.control.objective import Objective
+from tmscal.models.protocol import Model, Signal
+
+
+def double_integrator():
+    """pos' = vel, vel' = u: RK4 is exact for it (the solution is a quadratic in t per interval)."""
+    x, u, d, p = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("d", 0), ca.SX.sym("p", 0)
+    return Model.from_expressions(
+        "di", x=x, u=u, d=d, p=p, xdot=ca.vertcat(x[1], u[0]), y=x[0],
+        states=(Signal("pos", "m", -100, 100), Signal("vel", "m/s", -100, 100)),
+        inputs=(Signal("u", "m/s2", -10, 10),), disturbances=(), outputs=(Signal("pos", "m"),), params=(), p_value=[])
+
+
+def batch_optimum(x0, r, N, dt, w, m, s, tail, u_prev=0.0):
+    """The LQ optimum of Σ dt·w(pos_{k+1} − r)² + tail·w(pos_N − r)² + Σ m((u_k − u_{k−1})/s)², by least squares."""
+    A, B = np.array([[1, dt], [0, 1]]), np.array([dt**2 / 2, dt])
+    G = np.zeros((N, N))
+    free = np.zeros(N)
+    for k in range(N):
+        free[k] = (np.linalg.matrix_power(A, k + 1) @ x0)[0]
+        for j in range(k + 1):
+            G[k, j] = (np.linalg.matrix_power(A, k - j) @ B)[0]
+    wt = np.full(N, dt * w)
+    wt[-1] += tail * w
+    Dm = np.eye(N) - np.eye(N, k=-1)  # u_k − u_{k−1}
+    rows = np.vstack([np.sqrt(wt)[:, None] * G, np.sqrt(m) / s * Dm])
+    rhs = np.r_[np.sqrt(wt) * (r - free), np.sqrt(m) / s * np.r_[u_prev, np.zeros(N - 1)]]
+    return np.linalg.lstsq(rows, rhs, rcond=None)[0]
+
+
+def setup(ctrl, m, x0, r, steps):
+    ctrl.reset(m, 0.5, np.array([0.0]), LoopSignals.of_plant(m, ["pos"]))
+    obs = Observation(0, 0.0, m.output(x0, [0.0], []), np.zeros(0), np.array([r]), np.zeros((steps, 0)),
+                      np.full((steps, 1), r), np.asarray(x0, float))
+    ctrl.start(obs)
+    return obs
+
+
+@pytest.mark.parametrize("tail", [0.0, 3.0])
+def test_nmpc_plan_is_the_known_optimal_trajectory(tail):
+    m, N, dt = double_integrator(), 12, 0.5
+    ctrl = NMPC(Objective({"pos": 2.0}), horizon_s=N * dt, intervals=N, move_weight=0.5, terminal_s=tail,
+                estimator="plant", jit=False, ipopt={"tol": 1e-10})
+    x0 = np.array([0.3, -0.4])
+    obs = setup(ctrl, m, x0, 1.0, N + 1)
+    step = ctrl.step(obs)
+    assert step.result.status == "Solve_Succeeded"
+    expect = batch_optimum(x0, 1.0, N, dt, 2.0, 0.5, 20.0, tail)
+    np.testing.assert_allclose(ctrl.plan_.u[:, 0], expect, atol=1e-5)
+    assert step.u[0] == pytest.approx(expect[0], abs=1e-5)
+
+
+def test_warm_start_is_shifted_rolled_out_and_saves_iterations():
+    m, N, dt = double_integrator(), 20, 0.5
+    ctrl = NMPC(Objective({"pos": 2.0}), horizon_s=N * dt, intervals=N, move_weight=0.5, estimator="plant", jit=False)
+    x0 = np.array([0.0, 0.0])
+    obs = setup(ctrl, m, x0, 1.0, N + 1)
+    first = ctrl.step(obs)
+    u0 = first.u.copy()
+    ctrl.applied(u0, obs)
+    A, B = np.array([[1, dt], [0, 1]]), np.array([dt**2 / 2, dt])
+    x1 = A @ x0 + B * u0[0]
+    ocp = ctrl.ocps_[0]
+    ws, _ = ctrl.warm_[0]
+    rolled = ctrl._rolled(0, ws.shifted(ocp, 1), x1, np.zeros((N, 0)))
+    X, U = ocp.unpack(rolled.w)
+    np.testing.assert_allclose(X[0], x1)
+    np.testing.assert_allclose(X[1:], np.array([A @ X[k] + B * U[k, 0] for k in range(N)]), atol=1e-12)  # continuity holds
+    np.testing.assert_allclose(U[:-1], ocp.unpack(ws.w)[1][1:])  # the inputs moved one interval earlier
+    obs1 = Observation(1, dt, m.output(x1, u0, []), np.zeros(0), np.array([1.0]), np.zeros((N + 1, 0)),
+                       np.ones((N + 1, 1)), x1)
+    second = ctrl.step(obs1)
+    assert first.result.status == second.result.status == "Solve_Succeeded"
+    assert second.result.iterations < first.result.iterations
+    # the warm start changes the path, not the answer: a cold solve of the second problem agrees
+    cold = NMPC(Objective({"pos": 2.0}), horizon_s=N * dt, intervals=N, move_weight=0.5, estimator="plant", jit=False)
+    cold.reset(m, dt, u0, LoopSignals.of_plant(m, ["pos"]))
+    cold.start(obs1)
+    assert cold.step(obs1).u[0] == pytest.approx(second.u[0], abs=1e-4)
+
+
+class IpoptFailsAt(NMPC):
+    """IPOPT given no iterations (and an unreachable tolerance) at the listed samples: a genuine Maximum_Iterations_Exceeded."""
+
+    def __init__(self, *args, fail_at=(), **kw):
+        super().__init__(*args, **kw)
+        self.fail_at = fail_at
+
+    def solve(self, index, x0, d, r, u_prev, k):
+        ocp = self.ocps_[index]
+        if k in self.fail_at:
+            keep, ocp.warm_options = ocp.warm_options, {**ocp.warm_options, "max_iter": 0, "tol": 1e-14, "acceptable_tol": 1e-14}
+            ocp._solvers.pop(True, None)
+            try:
+                return super().solve(index, x0, d, r, u_prev, k)
+            finally:
+                ocp.warm_options = keep
+                ocp._solvers.pop(True, None)
+        return super().solve(index, x0, d, r, u_prev, k)
+
+
+def test_a_failed_ipopt_solve_lets_the_shifted_plan_act_and_the_loop_goes_on():
+    m, dt = double_integrator(), 0.5
+    t = np.arange(10) * dt
+    cyc = Cycle("c", t, np.zeros((10, 0)), np.ones((10, 1)), ["pos"])
+    ctrl = IpoptFailsAt(Objective({"pos": 2.0}), horizon_s=5.0, intervals=10, move_weight=0.5, estimator="plant",
+                        jit=False, fail_at=(4,))
+    res = run_closed_loop(m, ctrl, cyc, [0.0, 0.0], [0.0])
+    assert res.status == "ok" and len(res.t) == 10
+    assert res.fallback.tolist() == [k == 4 for k in range(10)]
+    assert res.tally.counts["Maximum_Iterations_Exceeded"] == 1 and res.tally.failures == [(2.0, "Maximum_Iterations_Exceeded")]
+    assert res.tally.counts["Solve_Succeeded"] == 9
+    assert ctrl.info()["mode_solves"]["di"] == {"Solve_Succeeded": 9, "Maximum_Iterations_Exceeded": 1}
