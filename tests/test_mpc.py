@@ -165,3 +165,22 @@ def test_a_failed_qp_lets_the_previous_plan_shifted_act_and_is_counted():
     assert res.u[3, 0] == pytest.approx(np.clip(plan3[1, 0], -10, 10))
     assert res.u[4, 0] == pytest.approx(np.clip(plan4[2, 0], -10, 10))
     np.testing.assert_allclose(res.u[:3], ref.u[:3])  # identical until the failure
+
+
+def test_the_tail_rows_are_the_linear_model_at_the_tails_midpoint_with_the_last_input_held():
+    from scipy.integrate import solve_ivp
+
+    m = nonlinear_model()
+    lin_c = linearise(m, [1, 2, 0.5], [0.3, 0.7], [0.1])
+    lin = discretise(lin_c, 0.5, "zoh")
+    Np, Nc, rows, tau = 5, 2, [0, 1, 2], 6.0
+    pred = condensed(lin, Np, Nc, rows, (lin_c, tau))
+    assert pred.n_tail == 1 and pred.G.shape == ((Np + 1) * 3, Nc * 2)
+    x0, u_prev, dU, d = np.array([1.1, 1.8, 0.4]), np.array([0.2, 0.6]), np.array([[0.1, -0.2], [0.05, 0.1]]), np.full((Np + 1, 1), 0.3)
+    Y = pred.free(x0, u_prev, d) + pred.G @ dU.ravel()
+    x, u = x0.copy(), u_prev.copy()
+    for j in range(Np):
+        u = u + (dU[j] if j < Nc else 0.0)
+        x = lin.step(x, u, d[j])
+    sol = solve_ivp(lambda t, z: lin_c.rhs(z, u, d[Np]), (0, tau / 2), x, rtol=1e-11, atol=1e-12)  # the tail, input held
+    np.testing.assert_allclose(Y[-3:], lin_c.output(sol.y[:, -1], u, d[Np]), atol=1e-7)

@@ -21,19 +21,24 @@ def double_integrator():
 
 
 def batch_optimum(x0, r, N, dt, w, m, s, tail, u_prev=0.0):
-    """The LQ optimum of Σ dt·w(pos_{k+1} − r)² + tail·w(pos_N − r)² + Σ m((u_k − u_{k−1})/s)², by least squares."""
+    """The LQ optimum, by least squares, of Σ dt·w(pos_{k+1} − r)² + Σ m((u_k − u_{k−1})/s)²
+    + tail·w·(pos(τ/2) − r)², the tail's midpoint with the last input held: for the double integrator
+    the exponential-Euler tail is exact, pos(τ/2) = pos_N + (τ/2)·vel_N + (τ²/8)·u_{N−1}."""
     A, B = np.array([[1, dt], [0, 1]]), np.array([dt**2 / 2, dt])
-    G = np.zeros((N, N))
+    G, V = np.zeros((N, N)), np.zeros(N)  # positions after each interval, and the last velocity, per input
     free = np.zeros(N)
     for k in range(N):
         free[k] = (np.linalg.matrix_power(A, k + 1) @ x0)[0]
         for j in range(k + 1):
             G[k, j] = (np.linalg.matrix_power(A, k - j) @ B)[0]
-    wt = np.full(N, dt * w)
-    wt[-1] += tail * w
+    V = np.array([(np.linalg.matrix_power(A, N - 1 - j) @ B)[1] for j in range(N)])
+    vel_free = (np.linalg.matrix_power(A, N) @ x0)[1]
+    mid = G[-1] + tail / 2 * V
+    mid[-1] += tail**2 / 8
+    mid_free = free[-1] + tail / 2 * vel_free
     Dm = np.eye(N) - np.eye(N, k=-1)  # u_k − u_{k−1}
-    rows = np.vstack([np.sqrt(wt)[:, None] * G, np.sqrt(m) / s * Dm])
-    rhs = np.r_[np.sqrt(wt) * (r - free), np.sqrt(m) / s * np.r_[u_prev, np.zeros(N - 1)]]
+    rows = np.vstack([np.sqrt(dt * w) * G, np.sqrt(m) / s * Dm, np.sqrt(tail * w) * mid[None, :]])
+    rhs = np.r_[np.sqrt(dt * w) * (r - free), np.sqrt(m) / s * np.r_[u_prev, np.zeros(N - 1)], np.sqrt(tail * w) * (r - mid_free)]
     return np.linalg.lstsq(rows, rhs, rcond=None)[0]
 
 

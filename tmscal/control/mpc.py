@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import expm
 
 from tmscal.control.objective import Objective
 from tmscal.control.predictive import Mode, PredictiveController
@@ -93,6 +94,8 @@ class Prediction:
     rows : ndarray of int, shape (n_s,)
         The model outputs selected (row ``i·n_s + s`` is output ``rows[s]`` at step ``i+1``).
     lin : DiscreteLinearModel
+    n_tail : int
+        1 when a last row block holds the tail's midpoint (see :func:`condensed`), else 0.
     """
 
     Mx: np.ndarray
@@ -103,19 +106,26 @@ class Prediction:
     G: np.ndarray
     rows: np.ndarray
     lin: DiscreteLinearModel
+    n_tail: int = 0
 
     def free(self, x0, u_prev, d) -> np.ndarray:
         """``Y_free`` (N_p·n_s,) for the state ``x0``, previous input and disturbances ``d`` (N_p+1, n_d)."""
         lin = self.lin
         n_u = lin.B.shape[1]
-        Np = self.Mu.shape[1] // max(n_u, 1) if n_u else 0
+        Np = self.T.shape[0] // max(n_u, 1) if n_u else 0
         ups = np.tile(np.asarray(u_prev, float) - lin.u0, Np)
         dd = (np.asarray(d, float) - lin.d0).ravel()
         return self.Mx @ (np.asarray(x0, float) - lin.x0) + self.Mu @ ups + self.Md @ dd + self.Mc
 
 
-def condensed(lin: DiscreteLinearModel, Np: int, Nc: int, rows) -> Prediction:
-    """The condensed prediction matrices of the outputs ``rows`` of ``lin`` (see :class:`Prediction`)."""
+def condensed(lin: DiscreteLinearModel, Np: int, Nc: int, rows, tail=None) -> Prediction:
+    """The condensed prediction matrices of the outputs ``rows`` of ``lin`` (see :class:`Prediction`).
+
+    With ``tail = (lin_c, tau)`` (the continuous linearisation and a tail length, s) one more row
+    block follows the ``N_p`` steps: the outputs at the midpoint of a tail of ``tau`` seconds after
+    the horizon with the last input held, ``x_mid = x_N + Φ·f(x_N, u_{N_p−1}, d_{N_p})``,
+    ``Φ = ∫_0^{τ/2} e^{A_c s} ds`` (exact for the linear model), as the NMPC's terminal tail.
+    """
     if not (1 <= Nc <= Np):
         raise ConfigError(f"MPC horizons need 1 <= N_c <= N_p, got N_c = {Nc}, N_p = {Np}")
     rows = np.asarray(rows, dtype=int)
@@ -143,11 +153,27 @@ def condensed(lin: DiscreteLinearModel, Np: int, Nc: int, rows) -> Prediction:
     # the affine term: x_i gets Σ_{j<i} A^j c
     acc = np.cumsum(P[:Np] @ c, axis=0)  # (Np, nx): Σ_{j<=i-1} A^j c for i = 1..Np
     Mc = (lin.y0[rows][None, :] + acc @ C.T).reshape(-1)
+    if tail is not None:
+        lin_c, tau = tail
+        Ac, Bc, Bdc, f0 = lin_c.A, lin_c.B, lin_c.Bd, lin_c.f0
+        phi = expm(np.block([[Ac, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (0.5 * tau))[:nx, nx:]
+        K = C @ (np.eye(nx) + phi @ Ac)
+        KB = np.array([K @ P[Np - 1 - j] @ B for j in range(Np)])  # (Np, ns, nu)
+        KBd = np.array([K @ P[Np - 1 - j] @ Bd for j in range(Np)])
+        tu = np.zeros((ns, Np * nu))
+        td = np.zeros((ns, (Np + 1) * nd))
+        tu[:, :] = KB.transpose(1, 0, 2).reshape(ns, Np * nu)
+        tu[:, (Np - 1) * nu:] += C @ phi @ Bc + D
+        td[:, : Np * nd] = KBd.transpose(1, 0, 2).reshape(ns, Np * nd)
+        td[:, Np * nd:] += C @ phi @ Bdc + Dd
+        tc = lin.y0[rows] + K @ acc[-1] + C @ phi @ f0
+        Mx = np.vstack([Mx, K @ P[Np]])
+        Mu, Md, Mc = np.vstack([Mu, tu]), np.vstack([Md, td]), np.r_[Mc, tc]
     T = np.zeros((Np * nu, Nc * nu))
     for j in range(Np):
         for l in range(min(j, Nc - 1) + 1):
             T[j * nu:(j + 1) * nu, l * nu:(l + 1) * nu] = np.eye(nu)
-    return Prediction(Mx, Mu, Md, Mc, T, Mu @ T, rows, lin)
+    return Prediction(Mx, Mu, Md, Mc, T, Mu @ T, rows, lin, int(tail is not None))
 
 
 # --- QP solvers --------------------------------------------------------------------------------
@@ -290,7 +316,8 @@ class MPC(PredictiveController):
     input_scale : dict, optional
         ``{input: (lo, hi)}`` the normalisation to [0, 1] uses; default the loop's (the plant's) input bounds.
     terminal_s : float
-        The errors at the last prediction step weigh as if held ``terminal_s`` more seconds (0: the seed's cost).
+        A tail of ``terminal_s`` seconds after the horizon with the last input held, priced at its
+        midpoint (errors and energy), as the NMPC's (:func:`condensed`); 0: the seed's cost.
     """
 
     name = "mpc"
@@ -388,23 +415,29 @@ class MPC(PredictiveController):
         # mode's actuator positions, where its model was never fitted
         xp = np.clip(x0, mode.x_lower, mode.x_upper)
         up = np.clip(u_prev, mode.u_lower, mode.u_upper)
-        lin = discretise(linearise(mode.model, xp, up, d0), self.dt_, self.discretisation)
-        mqp.pred = condensed(lin, self.prediction_steps, self.control_steps, mqp.info["rows"])
+        lin_c = linearise(mode.model, xp, up, d0)
+        lin = discretise(lin_c, self.dt_, self.discretisation)
+        tail = (lin_c, self.terminal_s) if self.terminal_s > 0 else None
+        mqp.pred = condensed(lin, self.prediction_steps, self.control_steps, mqp.info["rows"], tail)
         mqp.k_lin, mqp.new_matrices = k, True
         info, Np, Nc, nu = mqp.info, self.prediction_steps, self.control_steps, mode.model.nu
         ns = len(info["used"])
         Gs = mqp.pred.G * np.tile(info["span"], Nc)[None, :]  # per normalised move
-        # tracking: rows of errors over the horizon
-        Ebig = np.kron(np.eye(Np), info["E"] * info["gains"][:, None])  # (Np·n_e, Np·n_s)
-        W = np.tile(info["weights"], Np) * self.dt_
-        W[-len(info["weights"]):] += info["weights"] * self.terminal_s  # the error held over a tail after the horizon
+        # tracking: rows of errors over the horizon (and the tail's midpoint, weighted by its length)
+        nb = Np + mqp.pred.n_tail
+        Ebig = np.kron(np.eye(nb), info["E"] * info["gains"][:, None])  # (nb·n_e, nb·n_s)
+        W = np.tile(info["weights"], nb) * self.dt_
+        price = np.tile(info["price"], nb) * self.dt_
+        if mqp.pred.n_tail:
+            W[Np * len(info["weights"]):] = info["weights"] * self.terminal_s
+            price[Np * ns:] = info["price"] * self.terminal_s
         GE = Ebig @ Gs
         n_v = Nc * nu + 1
         H = np.zeros((n_v, n_v))
         H[:-1, :-1] = 2 * (GE.T @ (W[:, None] * GE) + np.diag(np.tile(info["R"], Nc)))
         H[-1, -1] = 2 * self.slack_weight[1]
         H[:-1, :-1] += 1e-9 * np.eye(n_v - 1)
-        info.update(Ebig=Ebig, W=W, GE=GE, Gs=Gs, price_big=np.tile(info["price"], Np) * self.dt_)
+        info.update(Ebig=Ebig, W=W, GE=GE, Gs=Gs, price_big=price)
         # constraints: input box over the control horizon, soft output limits over the prediction horizon
         Tc = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(nu))
         rows_A, lo_rows = [np.hstack([Tc, np.zeros((Nc * nu, 1))])], []
@@ -430,8 +463,9 @@ class MPC(PredictiveController):
         if not (np.all(np.isfinite(Yf)) and np.all(np.isfinite(mqp.H))) or np.max(np.abs(Yf), initial=0.0) > 1e9:
             return np.zeros((0, nu)), math.inf, SolveResult(False, "prediction_diverges", 0, 0.0,
                                                              "the linearised model's prediction over the horizon blows up")
-        steps = np.minimum(np.arange(1, Np + 1), len(r) - 1)
-        rr = np.column_stack([np.full(Np, val) if kind == "const" else r[steps, val] for kind, val in info["ref_kind"]])
+        nb = Np + pred.n_tail
+        steps = np.minimum(np.minimum(np.arange(1, nb + 1), Np), len(r) - 1)  # the tail follows the last reference
+        rr = np.column_stack([np.full(nb, val) if kind == "const" else r[steps, val] for kind, val in info["ref_kind"]])
         Ef = info["Ebig"] @ Yf - (rr * info["gains"][None, :]).ravel()
         f = np.zeros(Nc * nu + 1)
         f[:-1] = 2 * info["GE"].T @ (info["W"] * Ef) + info["Gs"].T @ info["price_big"]

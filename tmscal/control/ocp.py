@@ -94,9 +94,14 @@ class Cost:
         kJ, so that what the actuators cost is what the model says they draw (e.g. a chiller's
         compressor power), integrated over time like the tracking.
     terminal_s : float
-        The tracking error at the horizon's end weighs as if held ``terminal_s`` more seconds (a
-        tail after the horizon, for a receding-horizon controller whose horizon is short against the
-        plant's time constants); 0: none.
+        A tail of ``terminal_s`` seconds after the horizon, priced: the inputs held at their last
+        value, the stage cost (tracking and energy) over the tail taken as ``terminal_s`` times its
+        value at the tail's midpoint state ``x_N + Φ·f(x_N, u_{N−1}, d_{N−1})``, with
+        ``Φ = ∫_0^{τ/2} e^{Js} ds`` (an exponential-Euler step over half the tail, ``J = ∂f/∂x`` at
+        the OCP's first substep point: the fast modes go to their quasi-steady state, the slow ones
+        move by ``(τ/2)·f``). For a receding-horizon controller whose horizon is short against the
+        plant's slow modes (a battery's quarter of an hour): without it, a plan does not see what a
+        state reached at the horizon's end is worth later. 0: none.
     """
 
     track: dict[str, float] = field(default_factory=lambda: {"T_1": 1.0})
@@ -147,7 +152,7 @@ def energy_weights(cost: Cost, model: Model):
             np.array([model.output_names.index(n) for n in cost.energy], dtype=int))
 
 
-def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s, y_energy=None) -> dict:
+def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s, y_energy=None, y_tail=None) -> dict:
     """The objective's terms ``{tracking, effort, moves, energy, terminal, total}`` of a trajectory.
 
     Parameters
@@ -165,11 +170,18 @@ def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s,
         Each input's scale (:meth:`Cost.input_scale`).
     y_energy : array_like, shape (N, n_e), optional
         The priced outputs (:attr:`Cost.energy` order) at the end of each interval.
+    y_tail : array_like, shape (n_y,), optional
+        All outputs at the tail's midpoint (:attr:`Cost.terminal_s`).
     """
     w, _, e, m = cost_weights(cost, model)
     y_track, u, r = (np.asarray(a, dtype=float) for a in (y_track, u, r))
     tracking = float(dt * np.sum(w * (y_track - r) ** 2))
-    terminal = float(cost.terminal_s * np.sum(w * (y_track[-1] - r[-1]) ** 2)) if len(y_track) else 0.0
+    terminal = 0.0
+    if y_tail is not None and cost.terminal_s > 0 and len(y_track):
+        p, idx = energy_weights(cost, model)
+        yt = np.asarray(y_tail, dtype=float)
+        track_idx = [model.output_names.index(n) for n in cost.track]
+        terminal = float(cost.terminal_s * (np.sum(w * (yt[track_idx] - r[-1]) ** 2) + np.sum(p * yt[idx])))
     effort = float(dt * np.sum(e * np.abs(u / s) ** cost.effort_exponent))
     du = np.diff(np.vstack([np.asarray(u_prev, dtype=float)[None, :], u]), axis=0) / s
     moves = float(np.sum(m * du**2))
@@ -460,6 +472,8 @@ class OCP:
             self.substep_choice = SubstepChoice(int(substeps), self.dt, float("nan"), "",
                                                 f"M = {int(substeps)} given (Δt = {self.dt:g} s)")
         self.M = self.substep_choice.substeps
+        self.tail = cost.terminal_s > 0
+        self.tail_phi = self._tail_matrix(substep_points[0] if substep_points else None) if self.tail else None
         self.options = {**IPOPT_DEFAULTS, **(options or {})}
         self.warm_options = {**WARM_START_OPTIONS, **(warm_options or {})}
         self.track_w, self.track_idx, self.effort_w, self.move_w = cost_weights(cost, model)
@@ -470,6 +484,26 @@ class OCP:
         self._build()
         self._solvers: dict[bool, ca.Function] = {}
         self.build_s = time.perf_counter() - t0
+
+    def _tail_matrix(self, point) -> np.ndarray:
+        """``Φ = ∫_0^{τ/2} e^{Js} ds`` with ``J = ∂f/∂x`` at ``point = (label, x, u, d)`` (default the
+        bounds' midpoint), from the matrix exponential of ``[[J, I], [0, 0]]·τ/2``."""
+        from scipy.linalg import expm
+
+        from tmscal.models.linearise import linearise
+
+        m, b = self.model, self.bounds
+        if point is None:
+            point = ("bounds midpoint", _mid(b.x_lo, b.x_hi, m.bounds("states")), 0.5 * (b.u_lo + b.u_hi), np.zeros(m.nd))
+        _, x, u, d = point
+        J = linearise(m, x, u, d).A
+        nx = m.nx
+        E = expm(np.block([[J, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (0.5 * self.cost.terminal_s))
+        phi = E[:nx, nx:]
+        if not np.all(np.isfinite(phi)):
+            raise ConfigError(f"OCP: the terminal tail's matrix is not finite at {point[0]} (an unstable mode over "
+                              f"{self.cost.terminal_s:g} s?); use a shorter cost.terminal_s")
+        return phi
 
     # scaling -------------------------------------------------------------------------------
     def _set_scaling(self) -> None:
@@ -494,7 +528,8 @@ class OCP:
         """What the per-interval functions take besides ``v`` and ``q``: step, scaling, weights
         (inputs, not constants, so one compiled function serves every horizon, bound and weight)."""
         return np.concatenate([[self.dt, 1.0 / self.T], self.x_off, self.x_sc, self.u_off,
-                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.energy_p])
+                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.energy_p,
+                               [self.cost.terminal_s] if self.tail else [], self.tail_phi.T.ravel() if self.tail else []])
 
     def _interval_functions(self) -> dict:
         """Per-interval SX functions of ``v = [xs_k; us_k; xs_{k+1}]``, ``q = [d_k; r_k]`` and the
@@ -505,13 +540,14 @@ class OCP:
         k = ca.SX.sym("k", len(self._constants()))
         parts, i = {}, 0
         for name, n in (("dt", 1), ("invT", 1), ("x_off", nx), ("x_sc", nx), ("u_off", nu), ("u_sc", nu),
-                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(self.energy_idx))):
+                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(self.energy_idx)),
+                        ("tau", int(self.tail)), ("phi", nx * nx if self.tail else 0)):
             parts[name], i = k[i : i + n], i + n
         xs, us, xn_s = v[:nx], v[nx : nx + nu], v[nx + nu :]
         x = parts["x_off"] + parts["x_sc"] * xs
         u = parts["u_off"] + parts["u_sc"] * us
         xn = parts["x_off"] + parts["x_sc"] * xn_s
-        d, r, omega = q[:nd], q[nd : nd + nr], q[nd + nr]  # omega: the tracking's weight multiplier (terminal tail)
+        d, r, tail = q[:nd], q[nd : nd + nr], q[nd + nr]  # tail: 1 on the last interval (Cost.terminal_s), else 0
         p = ca.DM(m.p)
         h = parts["dt"] / self.M
         xe = x
@@ -525,9 +561,16 @@ class OCP:
         y = m.h(xn, u, d, p)
         yc = (y[self.yc_idx.tolist()] - parts["y_off"]) / parts["y_sc"] if nyc else ca.SX(0, 1)
         err = y[self.track_idx.tolist()] - r
-        L = parts["dt"] * omega * ca.dot(parts["w"], err**2)
+        L = parts["dt"] * ca.dot(parts["w"], err**2)
         if self.energy_idx.size:
             L += parts["dt"] * ca.dot(parts["p"], y[self.energy_idx.tolist()])
+        if self.tail:
+            x_mid = xn + ca.mtimes(ca.reshape(parts["phi"], nx, nx), m.f(xn, u, d, p))
+            y_mid = m.h(x_mid, u, d, p)
+            ell = ca.dot(parts["w"], (y_mid[self.track_idx.tolist()] - r) ** 2)
+            if self.energy_idx.size:
+                ell += ca.dot(parts["p"], y_mid[self.energy_idx.tolist()])
+            L += tail * parts["tau"] * ell
         if np.any(self.effort_w):
             L += parts["dt"] * ca.dot(parts["e"], ca.constpow(ca.fabs(u / parts["s"]), float(self.cost.effort_exponent)))
         L = L * parts["invT"]
@@ -581,9 +624,9 @@ class OCP:
         V = ca.vertcat(Z, Xnext)
         D = ca.reshape(P[nx : nx + N * nd], nd, N)
         R = ca.reshape(P[nx + N * nd : nx + N * nd + N * nr], nr, N)
-        omega = np.ones((1, N))
-        omega[0, -1] += self.cost.terminal_s / self.dt  # the terminal tail weighs the last interval's tracking
-        return V, ca.vertcat(D, R, ca.DM(omega))
+        tail = np.zeros((1, N))
+        tail[0, -1] = 1.0
+        return V, ca.vertcat(D, R, ca.DM(tail))
 
     def _move_cost(self, w, P):
         """``Σ_i m_i Σ_k ((u_k − u_{k−1})/s_i)² / T`` in the scaled variables."""
@@ -793,8 +836,13 @@ class OCP:
         lam_blocks = lam_g[self.nx :].reshape(self.N, self.ng_k)
         g = np.asarray(sol["g"]).reshape(-1)
         cont = g[self.nx :].reshape(self.N, self.ng_k)[:, : self.nx] * self.x_sc
+        y_tail = None
+        if ok and self.tail:
+            dN = d[-1] if self.nd else np.zeros(0)
+            x_mid = X[-1] + self.tail_phi @ self.model.rhs(X[-1], U[-1], dN)
+            y_tail = self.model.output(x_mid, U[-1], dN)
         terms = evaluate_cost(self.cost, self.model, self.dt, Y[1:, self.track_idx], U, r, u_prev, self.s_u,
-                              Y[1:, self.energy_idx]) if ok else \
+                              Y[1:, self.energy_idx], y_tail) if ok else \
             {"tracking": math.nan, "effort": math.nan, "moves": math.nan, "energy": math.nan, "terminal": math.nan,
              "total": math.nan}
         iters = int(stats.get("iter_count", 0))
