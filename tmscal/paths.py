@@ -9,11 +9,14 @@ STORE_ENV = "TMSCAL_STORE"
 
 
 def repo_root() -> Path:
-    """The directory holding the shipped ``recipes/`` and ``datasets/``.
+    """The directory holding the shipped ``recipes/``, ``datasets/`` and ``data/real/``.
 
-    For a source checkout or an editable install that is the package's parent directory.
+    For a source checkout or an editable install that is the package's parent directory; for
+    a wheel, the package's ``_shipped/`` folder (``setup.py`` copies them there).
     """
-    return Path(__file__).resolve().parent.parent
+    package = Path(__file__).resolve().parent
+    installed = package / "_shipped"
+    return installed if installed.is_dir() and not (package.parent / "recipes").is_dir() else package.parent
 
 
 def shipped_datasets() -> Path:
@@ -34,3 +37,33 @@ def store_root(store: str | os.PathLike | None = None) -> Path:
     if env:
         return Path(env)
     return Path.cwd() / "datasets"
+
+
+NAME_MAX = 100
+_NAME_CHARS = frozenset("_-.+")
+
+
+def check_name(name, what: str = "name") -> str:
+    """``name`` if it may become one directory name, else :class:`~tmscal.errors.ConfigError`.
+
+    The one rule for every name that becomes a path (dataset names, run names, recipe stems):
+    1 to :data:`NAME_MAX` characters, a letter or digit first (any script), then letters,
+    digits, ``_``, ``-``, ``.`` or ``+``. So no ``/``, no ``..``, nothing hidden, no spaces or
+    control characters.
+    """
+    from tmscal.errors import ConfigError
+
+    text = name if isinstance(name, str) else ""
+    ok = (
+        0 < len(text) <= NAME_MAX
+        and text[0].isalnum()
+        and all(c.isalnum() or c in _NAME_CHARS for c in text)
+        and text.isprintable()
+    )
+    if not ok:
+        shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:77] + "..."
+        raise ConfigError(
+            f"{what} {shown} is not allowed: use 1 to {NAME_MAX} letters, digits, '_', '-', '.' or '+', "
+            f"starting with a letter or digit"
+        )
+    return text

@@ -28,7 +28,7 @@ from sklearn.utils.multiclass import type_of_target
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from tmscal.calibrate.fitness import CLASS_BETWEEN, CLASS_NAMES, CLASS_OFF, CLASS_ON
-from tmscal.errors import ArtifactError, DataError
+from tmscal.errors import ArtifactError, ConfigError, DataError
 
 SCHEMA = "tmscal.svm-feedforward"
 
@@ -195,6 +195,72 @@ def fit_thresholds(f, classes) -> tuple[float, float, int]:
     return float(cuts[ii[k]]), float(cuts[jj[k]]), int(best)
 
 
+def _check_classes(classes) -> None:
+    counts = {CLASS_NAMES[k]: int(np.sum(classes == k)) for k in CLASS_NAMES}
+    if counts["S0"] < 2 or counts["S1"] < 2:
+        raise DataError(
+            f"the SVM feedforward needs training conditions where the heater is optimally off (S0) and on (S1); "
+            f"got {counts}: widen the condition ranges"
+        )
+
+
+def _fold_labels(n: int, folds: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).permutation(n) % folds
+
+
+def out_of_fold_decision(X, classes, C, sigma, folds: int, seed: int = 0) -> np.ndarray:
+    """Each point's classifier output from a classifier trained on the other folds' S0/S1 points."""
+    X = np.asarray(X, dtype=float)
+    classes = np.asarray(classes, dtype=int)
+    fold = _fold_labels(len(X), folds, seed)
+    f = np.empty(len(X))
+    for k in range(folds):
+        train = (fold != k) & (classes != CLASS_BETWEEN)
+        if len(np.unique(classes[train])) < 2:
+            raise DataError(f"fold {k} of {folds} has training conditions of one class only: fewer folds or more conditions")
+        f[fold == k] = RBFClassifier(C=C, sigma=sigma).fit(X[train], classes[train]).decision_function(X[fold == k])
+    return f
+
+
+@dataclass
+class Candidate:
+    """One hyper-parameter pair of the selection, with its cross-validated accuracy."""
+
+    C: float
+    sigma: float
+    cv_accuracy: float
+    stored_values: int
+    n_support: int
+
+
+def select_feedforward(X, classes, features, u_range, Cs, sigmas, folds: int = 5, seed: int = 0,
+                       max_stored_values: int | None = None) -> tuple["SVMFeedforward", list[Candidate], bool]:
+    """The (C, σ) pair of best cross-validated three-class accuracy among those within the budget
+    of stored values (fewest stored values on a tie); when none fits the budget, the fewest
+    stored values. Returns the fitted feedforward, every candidate, and whether the budget held.
+
+    Cross-validated accuracy: out-of-fold outputs (:func:`out_of_fold_decision`), thresholds
+    fitted on them, and the share of training points the law then classifies right (the
+    thresholds see every fold, so this is slightly optimistic; the validation set is the honest
+    figure)."""
+    X = np.asarray(X, dtype=float)
+    classes = np.asarray(classes, dtype=int)
+    _check_classes(classes)
+    two = classes != CLASS_BETWEEN
+    cands = []
+    for C in Cs:
+        for sigma in sigmas:
+            f = out_of_fold_decision(X, classes, C, sigma, folds, seed)
+            f_lb, f_ub, miss = fit_thresholds(f, classes)
+            clf = RBFClassifier(C=C, sigma=sigma).fit(X[two], classes[two])
+            cands.append(Candidate(float(C), float(sigma), 1.0 - miss / len(X), clf.stored_values() + 2, clf.n_support_))
+    within = [c for c in cands if max_stored_values is None or c.stored_values <= max_stored_values]
+    pool = within or cands
+    best = max(pool, key=lambda c: (c.cv_accuracy, -c.stored_values)) if within else min(pool, key=lambda c: c.stored_values)
+    ff = SVMFeedforward.fit(X, classes, features, u_range, C=best.C, sigma=best.sigma, folds=folds, seed=seed)
+    return ff, cands, bool(within)
+
+
 @dataclass
 class SVMFeedforward:
     """The stored feedforward: classifier, heater law and the names of its features."""
@@ -204,19 +270,22 @@ class SVMFeedforward:
     law: HeaterLaw
 
     @classmethod
-    def fit(cls, X, classes, features, u_range, C=1.0, sigma=None) -> "SVMFeedforward":
-        """Train on conditions ``X`` (n, n_features) with optimal classes (S0/S1/S2 as 0/1/2)."""
+    def fit(cls, X, classes, features, u_range, C=1.0, sigma=None, folds: int | None = None, seed: int = 0) -> "SVMFeedforward":
+        """Train on conditions ``X`` (n, n_features) with optimal classes (S0/S1/S2 as 0/1/2).
+
+        The classifier sees the S0 and S1 points; the thresholds ``f_lb``, ``f_ub`` minimise the
+        misclassified training points of all three classes, with each point's ``f`` taken
+        out of fold when ``folds`` is given (from a classifier not trained on it). In-sample, the
+        S0 and S1 points all sit outside the margin (``|f| >= 1`` for a hard margin), so the
+        thresholds would open the S2 band to the whole margin; out of fold they see where
+        unseen points fall."""
         X = np.asarray(X, dtype=float)
         classes = np.asarray(classes, dtype=int)
+        _check_classes(classes)
         two = classes != CLASS_BETWEEN
-        counts = {CLASS_NAMES[k]: int(np.sum(classes == k)) for k in CLASS_NAMES}
-        if np.sum(classes == CLASS_OFF) < 2 or np.sum(classes == CLASS_ON) < 2:
-            raise DataError(
-                f"the SVM feedforward needs training conditions where the heater is optimally off (S0) and on (S1); "
-                f"got {counts}: widen the condition ranges"
-            )
         clf = RBFClassifier(C=C, sigma=sigma).fit(X[two], classes[two])
-        f_lb, f_ub, _ = fit_thresholds(clf.decision_function(X), classes)
+        f = out_of_fold_decision(X, classes, C, sigma, folds, seed) if folds else clf.decision_function(X)
+        f_lb, f_ub, _ = fit_thresholds(f, classes)
         return cls(list(features), clf, HeaterLaw(f_lb, f_ub, float(u_range[0]), float(u_range[1])))
 
     def decision(self, X) -> np.ndarray:
@@ -254,3 +323,79 @@ class SVMFeedforward:
         if len(features) != clf.n_features_in_:
             raise ArtifactError(f"feedforward: {len(features)} feature names for a classifier of {clf.n_features_in_} features")
         return cls(features, clf, law)
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One input of the feedforward map, from the disturbances ``d`` and the setpoint.
+
+    ``kind``: ``"disturbance"`` (``d[i]``), ``"setpoint"``, ``"margin"`` (``setpoint - d[i]``),
+    or ``"bilinear"`` (``c[0] + c[1] d[i] + c[2] d[j] + c[3] d[i] d[j]``: a heat-rejection law
+    (13) in speed and load, or a flow proportional to speed).
+    """
+
+    name: str
+    kind: str
+    i: int = -1
+    j: int = -1
+    c: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    def value(self, d, setpoint) -> float:
+        if self.kind == "disturbance":
+            return float(d[self.i])
+        if self.kind == "setpoint":
+            return float(setpoint)
+        if self.kind == "margin":
+            return float(setpoint) - float(d[self.i])
+        if self.kind == "bilinear":
+            a, b = float(d[self.i]), float(d[self.j])
+            return self.c[0] + self.c[1] * a + self.c[2] * b + self.c[3] * a * b
+        raise ConfigError(f"feature {self.name!r}: unknown kind {self.kind!r}")
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "i": self.i, "j": self.j, "c": list(self.c)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Feature":
+        try:
+            return cls(str(d["name"]), str(d["kind"]), int(d["i"]), int(d["j"]), tuple(float(v) for v in d["c"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArtifactError(f"feedforward feature: {exc!r}") from None
+
+
+@dataclass(frozen=True)
+class FeatureMap:
+    """The feedforward's inputs, in order: ``FeatureMap(features)(d, setpoint) -> (1, n)``."""
+
+    features: tuple[Feature, ...]
+
+    @property
+    def names(self) -> list[str]:
+        return [f.name for f in self.features]
+
+    def __call__(self, d, setpoint) -> np.ndarray:
+        return np.array([[f.value(d, setpoint) for f in self.features]])
+
+    def many(self, D, setpoints) -> np.ndarray:
+        """Features of many conditions: ``D`` (n, n_d), ``setpoints`` (n,) -> (n, n_features)."""
+        return np.array([[f.value(d, s) for f in self.features] for d, s in zip(D, setpoints)])
+
+    @classmethod
+    def of(cls, disturbance_names, names) -> "FeatureMap":
+        """Plain features: each name a disturbance or ``"setpoint"``."""
+        out = []
+        for n in names:
+            if n == "setpoint":
+                out.append(Feature(n, "setpoint"))
+            elif n in disturbance_names:
+                out.append(Feature(n, "disturbance", list(disturbance_names).index(n)))
+            else:
+                raise ConfigError(f"feedforward feature {n!r} is neither 'setpoint' nor a disturbance ({list(disturbance_names)})")
+        return cls(tuple(out))
+
+    def to_dict(self) -> list:
+        return [f.to_dict() for f in self.features]
+
+    @classmethod
+    def from_dict(cls, d) -> "FeatureMap":
+        return cls(tuple(Feature.from_dict(f) for f in d))

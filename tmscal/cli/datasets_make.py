@@ -16,7 +16,7 @@ import click
 import typer
 from typer.core import TyperGroup
 
-from tmscal.cli.common import console, finish, progress, recording
+from tmscal.cli.common import console, finish_with_dataset, progress, recording, safe, say_report
 from tmscal.cli.main import datasets_app
 from tmscal.data import store
 from tmscal.runs import start_run
@@ -39,23 +39,25 @@ def make_dataset_run(maker, values: dict, *, dataset=None, jobs: int = 1, schedu
     run = start_run("datasets make", name=f"datasets-make-{name}", out_root=out,
                     seed=opts.get(maker.seed_option) if maker.seed_option else None)
     run.t0 = t0
-    with recording(run, quiet):
+    with recording(run, quiet), store.writing(name, store_dir, force=force) as writer:
         made = maker.run(opts, MakeContext(name, progress(quiet), jobs, scheduler))
         ds = made.dataset
-        path = store.save(ds, store_dir, force=force)
-    run.dataset = {"name": name, "sha256": ds.content_sha256()}
-    run.metrics = {**made.metrics, "parquet_bytes": (path / "data.parquet").stat().st_size}
-    run.extra = {"command_line": ds.provenance["command_line"], "store_path": str(path),
-                 "checks": [c.to_dict() for c in made.checks]}
-    run.document = made.document
-    run.warnings.extend(made.warnings)
+        staged = writer.stage(ds)
+        run.dataset = {"name": name, "sha256": ds.content_sha256()}
+        run.metrics = {**made.metrics, "parquet_bytes": (staged / "data.parquet").stat().st_size}
+        run.extra = {"command_line": ds.provenance["command_line"], "store_path": str(writer.target),
+                     "checks": [c.to_dict() for c in made.checks]}
+        run.document = made.document
+        run.warnings.extend(made.warnings)
+        failed = [c for c in made.checks if not c.passed]
+        degrading = [w for w in run.warnings if w.degrades]
+        status = "degraded" if degrading else "acceptance_failed" if failed else "ok"
+        message = "; ".join([f"{w.code}: {w.message}" for w in degrading] + [c.message for c in failed])
+        final = finish_with_dataset(run, writer, status, message, quiet)
     if not quiet:
-        console.print(f"dataset {name}: {ds.n_cases} cases, {len(ds.table)} samples, {len(ds.channels)} channels -> {path}")
-    failed = [c for c in made.checks if not c.passed]
-    degrading = [w for w in run.warnings if w.degrades]
-    status = "degraded" if degrading else "acceptance_failed" if failed else "ok"
-    message = "; ".join([f"{w.code}: {w.message}" for w in degrading] + [c.message for c in failed])
-    finish(run, status, message, quiet)
+        console.print(f"dataset {safe(name)}: {ds.n_cases} cases, {len(ds.table)} samples, {len(ds.channels)} channels "
+                      f"-> {safe(writer.target)}")
+    say_report(final, quiet, status)
     return EXIT_OF_STATUS[status]
 
 

@@ -20,16 +20,21 @@ seed's (S31) leaves out. The cost, over inputs normalised to [0, 1] by their phy
 
     J = Σ_i Σ_e w_e (g_e (E_e y_i − r_{e,i}))² + Σ_i h Σ_j p_j y_{j,i} + Σ_l ‖ΔŨ_l‖²_R + ρ₂ ε² + ρ₁ ε
 
-with **errors** ``e`` that are any linear maps of the outputs with a gain and a reference (the seed's
-weighted errors (S24)-(S27) are such maps: ``K_1·(T_high,target − T_high,out)``,
-``K_3·((T_out − T_in) − ΔT_target)``; the simple case tracks one output), per-error weights,
+with **errors** ``e`` that are any linear maps of the outputs and the normalised inputs with a gain and a
+reference (the seed's weighted errors (S24)-(S27) are such maps: ``K_1·(T_high,target − T_high,out)``,
+``K_3·((T_out − T_in) − ΔT_target)``; an input term weighs the input's level, as the seed's ``Q`` over
+its augmented states ``[ΔT…, u(k−1)]`` (S21)-(S23) does; the simple case tracks one output), per-error weights,
 prices ``p_j`` on power outputs (linearised), and one slack ``ε ≥ 0`` softening every output
 limit ``lo − ε·s ≤ y_i ≤ hi + ε·s`` (``s`` the limit's scale). Subject to the input box and the
 rate bounds ``|Δu| ≤ Δu_max``. It is a dense QP in ``N_c·n_u + 1`` unknowns, solved by
 DAQP (dual active set, warm-started from the last active set), OSQP or qpOASES (through CasADi):
 see :data:`QP_SOLVERS` and ``benchmarks/bench_mpc.py`` for the measured choice. A model of
 several subsystems (e.g. three cooling circuits) is one model with all their states: the QP is
-then one stacked problem, separable where the subsystems do not interact.
+then one stacked problem, separable where the subsystems do not interact. ``subsystems`` makes
+them not interact in the tracking cost, as the seed's three augmented systems (S21)-(S23) do
+(each driven by its own actuator's increment only): an error of a subsystem is predicted to
+move with that subsystem's inputs only (the other inputs' moves are left out of its rows of
+``G``; the free response and the output limits keep the whole model).
 
 The linearisation is held (``relinearise_s = 0``) or renewed every ``relinearise_s`` seconds at the
 current estimate, input and disturbance. A failed QP lets the previous plan, shifted, act (counted).
@@ -53,6 +58,8 @@ from tmscal.results import SolveResult
 
 BIG = 1e20
 """Stands for an infinite bound in the QP data."""
+NO_BOUND = 1e9
+"""An output limit at or beyond ``±NO_BOUND`` is no bound (TOML has no null: ``[-1e9, 120.0]`` is "at most 120")."""
 QP_SOLVERS = ("daqp", "osqp", "qpoases")
 """The QP solvers the MPC can use. DAQP is the default: on this problem (dense, tens of unknowns,
 hundreds of inequalities, warm-started from the previous active set) it was the fastest of the
@@ -64,7 +71,8 @@ class LinearError:
     """A tracked error: ``z = gain · (Σ_j coefficients[j]·y_j − reference)``, weighted ``weight·z²``.
 
     ``reference`` is a number, or the name of a cycle reference (``ref``); ``coefficients`` map
-    output names to numbers.
+    output names, or input names, to numbers. An input enters normalised to [0, 1] over its
+    range, at the step's input (``u_{i−1}`` beside ``y_i``, the seed's ``u(k−1)`` in ``ξ(k)``).
     """
 
     name: str
@@ -94,8 +102,11 @@ class Prediction:
     rows : ndarray of int, shape (n_s,)
         The model outputs selected (row ``i·n_s + s`` is output ``rows[s]`` at step ``i+1``).
     lin : DiscreteLinearModel
+    Mb : ndarray, shape (N_p·n_s, n_x)
+        Effect of a constant per-sample state disturbance ``b`` (``x_{i+1} = … + b``).
     n_tail : int
-        1 when a last row block holds the tail's midpoint (see :func:`condensed`), else 0.
+        1 when a last row block (``n_s`` more rows in every matrix but ``T``) holds the tail's
+        midpoint (see :func:`condensed`), else 0.
     """
 
     Mx: np.ndarray
@@ -106,6 +117,7 @@ class Prediction:
     G: np.ndarray
     rows: np.ndarray
     lin: DiscreteLinearModel
+    Mb: np.ndarray | None = None
     n_tail: int = 0
 
     def free(self, x0, u_prev, d) -> np.ndarray:
@@ -169,11 +181,16 @@ def condensed(lin: DiscreteLinearModel, Np: int, Nc: int, rows, tail=None) -> Pr
         tc = lin.y0[rows] + K @ acc[-1] + C @ phi @ f0
         Mx = np.vstack([Mx, K @ P[Np]])
         Mu, Md, Mc = np.vstack([Mu, tu]), np.vstack([Md, td]), np.r_[Mc, tc]
+        # the per-sample state disturbance b goes on over the tail as the rate b/Δt
+        Mb_tail = K @ np.sum(P[:Np], axis=0) + C @ phi / lin.dt
     T = np.zeros((Np * nu, Nc * nu))
     for j in range(Np):
         for l in range(min(j, Nc - 1) + 1):
             T[j * nu:(j + 1) * nu, l * nu:(l + 1) * nu] = np.eye(nu)
-    return Prediction(Mx, Mu, Md, Mc, T, Mu @ T, rows, lin, int(tail is not None))
+    Mb = np.einsum("sx,ixy->isy", C, np.cumsum(P[:Np], axis=0)).reshape(Np * ns, nx)  # Σ_{j<i} C A^j
+    if tail is not None:
+        Mb = np.vstack([Mb, Mb_tail])
+    return Prediction(Mx, Mu, Md, Mc, T, Mu @ T, rows, lin, Mb, int(tail is not None))
 
 
 # --- QP solvers --------------------------------------------------------------------------------
@@ -299,13 +316,18 @@ class MPC(PredictiveController):
         ``N_c`` (≤ ``N_p``); the moves are zero from ``N_c`` on.
     modes : list of Mode, optional
     errors : list of LinearError, optional
-        Further tracked errors (linear maps of outputs, gains, references), e.g. the seed's.
+        Further tracked errors (linear maps of outputs and inputs, gains, references), e.g. the seed's.
+    subsystems : list of (list of str, list of str), optional
+        ``(errors, inputs)`` per subsystem: those errors are predicted to move with those inputs'
+        increments only (the seed's three augmented systems); errors in no subsystem see every input.
     move_weight : float or dict
         ``R`` per normalised input (one number, or per input name).
     rate_limits : dict, optional
         ``{input: max |Δu| per sample}`` in the input's unit.
     limits : dict, optional
-        ``{output: (lo, hi)}`` softened by the slack (``None`` on a side: no bound).
+        ``{output: (lo, hi)}`` softened by the slack (``None``, or beyond ``±NO_BOUND`` as a TOML
+        recipe must write it, on a side: no bound; a one-sided limit's slack is in the output's unit,
+        a two-sided one's in its half-width).
     slack_weight : tuple of float
         ``(ρ₁, ρ₂)`` per unit of normalised violation.
     discretisation : {"zoh", "euler"}
@@ -318,12 +340,17 @@ class MPC(PredictiveController):
     terminal_s : float
         A tail of ``terminal_s`` seconds after the horizon with the last input held, priced at its
         midpoint (errors and energy), as the NMPC's (:func:`condensed`); 0: the seed's cost.
+    offset_free_s : float
+        Offset-free tracking: the model's one-step error on the measured states, low-pass filtered
+        over ``offset_free_s`` seconds, is predicted to persist as a constant state disturbance over
+        the horizon (the usual disturbance model of offset-free MPC); 0: off (the seed's MPC).
     """
 
     name = "mpc"
 
     def __init__(self, objective: Objective, prediction_steps: int, control_steps: int, modes: list[Mode] | None = None, *,
-                 errors: list[LinearError] | None = None, move_weight=1.0, rate_limits: dict | None = None,
+                 errors: list[LinearError] | None = None, subsystems: list | None = None, offset_free_s: float = 0.0,
+                 move_weight=1.0, rate_limits: dict | None = None,
                  limits: dict | None = None, slack_weight=(100.0, 1000.0), discretisation: str = "zoh",
                  relinearise_s: float = 0.0, qp_solver: str = "daqp", qp_settings: dict | None = None,
                  input_scale: dict | None = None, terminal_s: float = 0.0, preview: bool = True, estimator: str = "measured",
@@ -335,6 +362,8 @@ class MPC(PredictiveController):
         self.prediction_steps = int(prediction_steps)
         self.control_steps = int(control_steps)
         self.errors = list(errors or [])
+        self.subsystems = [(list(e), list(u)) for e, u in (subsystems or [])]
+        self.offset_free_s = float(offset_free_s)
         self.move_weight = move_weight
         self.rate_limits = dict(rate_limits or {})
         self.limits = dict(limits or {})
@@ -366,9 +395,10 @@ class MPC(PredictiveController):
         errors = [LinearError(n, {n: 1.0}, n, 1.0, w) for n, w in self.objective.track.items()] + self.errors
         names = m.output_names
         for e in errors:
-            bad = [n for n in e.coefficients if n not in names]
+            bad = [n for n in e.coefficients if n not in names and n not in m.input_names]
             if bad:
-                raise ConfigError(f"{where}: error {e.name!r} names outputs {bad} the model does not have ({names})")
+                raise ConfigError(f"{where}: error {e.name!r} names {bad}, neither outputs ({names}) nor inputs "
+                                  f"({m.input_names}) of the model")
             if isinstance(e.reference, str) and e.reference not in sig.references:
                 raise ConfigError(f"{where}: error {e.name!r} follows reference {e.reference!r}; the cycle has {sig.references}")
         bad = [n for n in self.limits if n not in names]
@@ -378,16 +408,21 @@ class MPC(PredictiveController):
                if n not in m.input_names]
         if bad:
             raise ConfigError(f"{where}: rate_limits / move_weight name {bad}, not inputs of the model ({m.input_names})")
-        used = list(dict.fromkeys([n for e in errors for n in e.coefficients] + list(self.objective.energy) + list(self.limits)))
+        used = list(dict.fromkeys([n for e in errors for n in e.coefficients if n in names] + list(self.objective.energy)
+                                  + list(self.limits)))
         rows = np.array([names.index(n) for n in used], dtype=int)
-        # error maps over the selected outputs
+        # error maps over the selected outputs and over the normalised inputs
         E = np.array([[e.coefficients.get(n, 0.0) for n in used] for e in errors], dtype=float).reshape(len(errors), len(used))
+        Eu = np.array([[e.coefficients.get(n, 0.0) if n not in names else 0.0 for n in m.input_names] for e in errors],
+                      dtype=float).reshape(len(errors), m.nu)
+        mask = self._subsystem_mask([e.name for e in errors], m.input_names, where)
         gains = np.array([e.gain for e in errors], dtype=float)
         weights = np.array([e.weight for e in errors], dtype=float)
         ref_kind = [("ref", sig.references.index(e.reference)) if isinstance(e.reference, str) else ("const", float(e.reference))
                     for e in errors]
         price = np.array([self.objective.energy.get(n, 0.0) for n in used])
-        lims = [(used.index(n), -np.inf if a is None else float(a), np.inf if b is None else float(b)) for n, (a, b) in self.limits.items()]
+        lims = [(used.index(n), -np.inf if a is None or a <= -NO_BOUND else float(a), np.inf if b is None or b >= NO_BOUND else float(b))
+                for n, (a, b) in self.limits.items()]
         # normalisation of inputs
         lo, hi = [], []
         for i, n in enumerate(m.input_names):
@@ -402,11 +437,27 @@ class MPC(PredictiveController):
         R = np.array([mw.get(n, 0.0) for n in m.input_names]) if isinstance(mw, dict) else np.full(m.nu, float(mw))
         rate = np.array([self.rate_limits.get(n, np.inf) for n in m.input_names]) / span
         mqp = _ModeQP(qp=qp_solver(self.qp_solver, self.qp_settings))
-        mqp.info = dict(rows=rows, used=used, E=E, gains=gains, weights=weights, ref_kind=ref_kind, price=price, lims=lims,
-                        span=span, u_base=base, R=R, rate=rate)
+        mqp.info = dict(rows=rows, used=used, E=E, Eu=Eu, mask=mask, gains=gains, weights=weights, ref_kind=ref_kind,
+                        price=price, lims=lims, span=span, u_base=base, R=R, rate=rate)
         if not hasattr(self, "mqp_"):
             self.mqp_ = {}
         self.mqp_[index] = mqp
+
+    def _subsystem_mask(self, errors: list, inputs: list, where: str) -> np.ndarray:
+        """``(n_e, n_u)``: 1 where error ``e``'s prediction moves with input ``j``'s increments."""
+        mask = np.ones((len(errors), len(inputs)))
+        seen = set()
+        for k, (errs, ins) in enumerate(self.subsystems):
+            bad = [e for e in errs if e not in errors] + [u for u in ins if u not in inputs]
+            if bad:
+                raise ConfigError(f"{where}: subsystem {k} names {bad}, not among the errors {errors} or inputs {inputs}")
+            twice = seen & set(errs)
+            if twice:
+                raise ConfigError(f"{where}: errors {sorted(twice)} are in more than one subsystem")
+            seen |= set(errs)
+            for e in errs:
+                mask[errors.index(e)] = [1.0 if u in ins else 0.0 for u in inputs]
+        return mask
 
     # -- the solve ------------------------------------------------------------------------------------
     def _linearise(self, index, x0, u_prev, d0, k):
@@ -423,7 +474,8 @@ class MPC(PredictiveController):
         info, Np, Nc, nu = mqp.info, self.prediction_steps, self.control_steps, mode.model.nu
         ns = len(info["used"])
         Gs = mqp.pred.G * np.tile(info["span"], Nc)[None, :]  # per normalised move
-        # tracking: rows of errors over the horizon (and the tail's midpoint, weighted by its length)
+        # tracking: rows of errors over the horizon (and the tail's midpoint, weighted by its length,
+        # its input the last one held)
         nb = Np + mqp.pred.n_tail
         Ebig = np.kron(np.eye(nb), info["E"] * info["gains"][:, None])  # (nb·n_e, nb·n_s)
         W = np.tile(info["weights"], nb) * self.dt_
@@ -431,13 +483,16 @@ class MPC(PredictiveController):
         if mqp.pred.n_tail:
             W[Np * len(info["weights"]):] = info["weights"] * self.terminal_s
             price[Np * ns:] = info["price"] * self.terminal_s
-        GE = Ebig @ Gs
+        T = mqp.pred.T
+        Tt = np.vstack([T, T[-nu:]]) if mqp.pred.n_tail else T
+        Eubig = np.kron(np.eye(nb), info["Eu"] * info["gains"][:, None])  # (nb·n_e, nb·n_u), normalised inputs
+        GE = (Ebig @ Gs + Eubig @ Tt) * np.tile(info["mask"], (nb, Nc))
         n_v = Nc * nu + 1
         H = np.zeros((n_v, n_v))
         H[:-1, :-1] = 2 * (GE.T @ (W[:, None] * GE) + np.diag(np.tile(info["R"], Nc)))
         H[-1, -1] = 2 * self.slack_weight[1]
         H[:-1, :-1] += 1e-9 * np.eye(n_v - 1)
-        info.update(Ebig=Ebig, W=W, GE=GE, Gs=Gs, price_big=price)
+        info.update(Ebig=Ebig, Eubig=Eubig, W=W, GE=GE, Gs=Gs, price_big=price)
         # constraints: input box over the control horizon, soft output limits over the prediction horizon
         Tc = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(nu))
         rows_A, lo_rows = [np.hstack([Tc, np.zeros((Nc * nu, 1))])], []
@@ -451,6 +506,19 @@ class MPC(PredictiveController):
         mqp.A = np.vstack(rows_A)
         mqp.H = H
 
+    def _bias(self, index, x0, u_prev, d0) -> np.ndarray:
+        """The filtered one-step model error on the measured states (``offset_free_s``), shape (n_x,)."""
+        mqp, lin = self.mqp_[index], self.mqp_[index].pred.lin
+        measured = self.estimators_[index].measured
+        b = mqp.info.setdefault("bias", np.zeros(lin.A.shape[0]))
+        prev = mqp.info.get("previous")
+        if prev is not None:
+            err = np.asarray(x0, float) - lin.step(prev[0], u_prev, prev[1]) - b
+            a = min(1.0, self.dt_ / self.offset_free_s)
+            b[measured] += a * err[measured]
+        mqp.info["previous"] = (np.asarray(x0, float).copy(), np.asarray(d0, float).copy())
+        return b
+
     def solve(self, index, x0, d, r, u_prev, k):
         mode, mqp = self.modes_[index], self.mqp_[index]
         info, Np, Nc, nu = mqp.info, self.prediction_steps, self.control_steps, mode.model.nu
@@ -460,19 +528,22 @@ class MPC(PredictiveController):
         pred = mqp.pred
         ns = len(info["used"])
         Yf = pred.free(x0, u_prev, d[np.minimum(np.arange(Np + 1), len(d) - 1)])
+        if self.offset_free_s > 0:
+            Yf = Yf + pred.Mb @ self._bias(index, x0, u_prev, d[0])
         if not (np.all(np.isfinite(Yf)) and np.all(np.isfinite(mqp.H))) or np.max(np.abs(Yf), initial=0.0) > 1e9:
             return np.zeros((0, nu)), math.inf, SolveResult(False, "prediction_diverges", 0, 0.0,
                                                              "the linearised model's prediction over the horizon blows up")
         nb = Np + pred.n_tail
         steps = np.minimum(np.minimum(np.arange(1, nb + 1), Np), len(r) - 1)  # the tail follows the last reference
         rr = np.column_stack([np.full(nb, val) if kind == "const" else r[steps, val] for kind, val in info["ref_kind"]])
-        Ef = info["Ebig"] @ Yf - (rr * info["gains"][None, :]).ravel()
+        up_n = (u_prev - info["u_base"]) / info["span"]
+        Ef = info["Ebig"] @ Yf + info["Eubig"] @ np.tile(up_n, nb) - (rr * info["gains"][None, :]).ravel()
         f = np.zeros(Nc * nu + 1)
         f[:-1] = 2 * info["GE"].T @ (info["W"] * Ef) + info["Gs"].T @ info["price_big"]
         f[-1] = self.slack_weight[0]
         const = float(Ef @ (info["W"] * Ef) + info["price_big"] @ Yf)
         span, base = info["span"], info["u_base"]
-        lo_n, hi_n, up_n = (mode.u_lower - base) / span, (mode.u_upper - base) / span, (u_prev - base) / span
+        lo_n, hi_n = (mode.u_lower - base) / span, (mode.u_upper - base) / span
         rate = info["rate"]
         lb, ub = np.r_[np.tile(-rate, Nc), 0.0], np.r_[np.tile(rate, Nc), BIG]
         # the input box over the control horizon, in moves from the previous input; a previous input
@@ -520,6 +591,8 @@ class MPC(PredictiveController):
             "slack_weight": list(self.slack_weight),
             "terminal_s": self.terminal_s,
             "errors": [vars(e) for e in self.errors],
+            "subsystems": [{"errors": e, "inputs": u} for e, u in self.subsystems],
+            "offset_free_s": self.offset_free_s,
             "qp_ms_median": float(np.median(qp)) if qp.size else None,
             "qp_ms_p99": float(np.percentile(qp, 99)) if qp.size else None,
         }

@@ -150,7 +150,7 @@ class NMPC(PredictiveController):
         super().start(obs)
         for i, mode in enumerate(self.modes_):
             t0 = time.perf_counter()
-            self.ocps_[i] = self._ocp(mode, self.estimators_[i].x_, self.estimators_[i].d_of(obs.d))
+            self.ocps_[i] = self._ocp(mode, self.estimators_[i].x_, self.estimators_[i].d_of(obs.d, obs.y))
             self.build_s_[mode.name] = time.perf_counter() - t0
 
     def _ocp(self, mode: Mode, x0, d0) -> OCP:

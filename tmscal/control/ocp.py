@@ -43,6 +43,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tmscal.errors import ConfigError
+from tmscal.models.casadi_tools import cached
 from tmscal.models.compiled import DEFAULT_FLAGS, compile_functions
 from tmscal.models.protocol import Model
 from tmscal.models.simulate import choose_substeps, eigenvalues, simulate
@@ -330,22 +331,20 @@ class WarmStart:
     def shifted(self, ocp: "OCP", steps: int = 1) -> "WarmStart":
         """Shifted by ``steps`` intervals (for the next receding-horizon step): each node's values move
         ``steps`` nodes earlier, the last interval's are repeated at the end."""
-        nb, N = ocp.nx + ocp.nu, ocp.N
-        ng_k = ocp.nx + ocp.n_yc
+        nb, N, nx = ocp.nx + ocp.nu, ocp.N, ocp.nx
         steps = min(int(steps), N)  # older than the horizon: every node is the last one's
 
-        def shift_blocks(v, head, width, tail):
-            blocks = v[head : head + N * width].reshape(N, width)
-            blocks = np.vstack([blocks[steps:], np.repeat(blocks[-1:], steps, axis=0)])
-            return np.concatenate([v[:head], blocks.ravel(), v[head + N * width :]]) if tail else np.concatenate([v[:head], blocks.ravel()])
-
-        def shift_w(v):
+        def shift_w(v):  # [x_k u_k] blocks, then x_N: the last block becomes [x_N u_{N-1}]
             blocks = v[: N * nb].reshape(N, nb)
             last = v[N * nb :]
-            new_blocks = np.vstack([blocks[steps:], np.repeat(np.r_[last, blocks[-1, ocp.nx :]][None, :], steps, axis=0)])
-            return np.r_[new_blocks.ravel(), last]
+            tail = np.repeat(np.r_[last, blocks[-1, nx:]][None, :], steps, axis=0)
+            return np.r_[np.vstack([blocks[steps:], tail]).ravel(), last]
 
-        return WarmStart(shift_w(self.w), shift_w(self.lam_x), shift_blocks(self.lam_g, ocp.nx, ng_k, False))
+        def shift_g(v):  # the initial-state rows, then one block per interval
+            blocks = v[nx:].reshape(N, ocp.ng_k)
+            return np.r_[v[:nx], np.vstack([blocks[steps:], np.repeat(blocks[-1:], steps, axis=0)]).ravel()]
+
+        return WarmStart(shift_w(self.w), shift_w(self.lam_x), shift_g(self.lam_g))
 
 
 @dataclass(kw_only=True)
@@ -525,11 +524,13 @@ class OCP:
 
     # the NLP -----------------------------------------------------------------------------
     def _constants(self) -> np.ndarray:
-        """What the per-interval functions take besides ``v`` and ``q``: step, scaling, weights
-        (inputs, not constants, so one compiled function serves every horizon, bound and weight)."""
+        """What the per-interval functions take besides ``v`` and ``q``: step, scaling, weights and the
+        model's parameters (inputs, not constants, so one compiled function serves every horizon,
+        bound, weight and parameter set of a model)."""
         return np.concatenate([[self.dt, 1.0 / self.T], self.x_off, self.x_sc, self.u_off,
-                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.energy_p,
-                               [self.cost.terminal_s] if self.tail else [], self.tail_phi.T.ravel() if self.tail else []])
+                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.model.p,
+                               self.energy_p, [self.cost.terminal_s] if self.tail else [],
+                               self.tail_phi.T.ravel() if self.tail else []])
 
     def _interval_functions(self) -> dict:
         """Per-interval SX functions of ``v = [xs_k; us_k; xs_{k+1}]``, ``q = [d_k; r_k]`` and the
@@ -540,15 +541,15 @@ class OCP:
         k = ca.SX.sym("k", len(self._constants()))
         parts, i = {}, 0
         for name, n in (("dt", 1), ("invT", 1), ("x_off", nx), ("x_sc", nx), ("u_off", nu), ("u_sc", nu),
-                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(self.energy_idx)),
-                        ("tau", int(self.tail)), ("phi", nx * nx if self.tail else 0)):
+                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(m.p)),
+                        ("price", len(self.energy_idx)), ("tau", int(self.tail)), ("phi", nx * nx if self.tail else 0)):
             parts[name], i = k[i : i + n], i + n
         xs, us, xn_s = v[:nx], v[nx : nx + nu], v[nx + nu :]
         x = parts["x_off"] + parts["x_sc"] * xs
         u = parts["u_off"] + parts["u_sc"] * us
         xn = parts["x_off"] + parts["x_sc"] * xn_s
         d, r, tail = q[:nd], q[nd : nd + nr], q[nd + nr]  # tail: 1 on the last interval (Cost.terminal_s), else 0
-        p = ca.DM(m.p)
+        p = parts["p"]
         h = parts["dt"] / self.M
         xe = x
         for _ in range(self.M):
@@ -563,13 +564,13 @@ class OCP:
         err = y[self.track_idx.tolist()] - r
         L = parts["dt"] * ca.dot(parts["w"], err**2)
         if self.energy_idx.size:
-            L += parts["dt"] * ca.dot(parts["p"], y[self.energy_idx.tolist()])
+            L += parts["dt"] * ca.dot(parts["price"], y[self.energy_idx.tolist()])
         if self.tail:
             x_mid = xn + ca.mtimes(ca.reshape(parts["phi"], nx, nx), m.f(xn, u, d, p))
             y_mid = m.h(x_mid, u, d, p)
             ell = ca.dot(parts["w"], (y_mid[self.track_idx.tolist()] - r) ** 2)
             if self.energy_idx.size:
-                ell += ca.dot(parts["p"], y_mid[self.energy_idx.tolist()])
+                ell += ca.dot(parts["price"], y_mid[self.energy_idx.tolist()])
             L += tail * parts["tau"] * ell
         if np.any(self.effort_w):
             L += parts["dt"] * ca.dot(parts["e"], ca.constpow(ca.fabs(u / parts["s"]), float(self.cost.effort_exponent)))
@@ -586,6 +587,23 @@ class OCP:
                              [ca.triu(ca.hessian(sigma * L + ca.dot(lam, gk), v)[0])], opts),
         }
 
+    def _functions(self):
+        """The per-interval functions (compiled when asked), built once per process for a model,
+        sub-step count and structure: a sweep of horizons and bounds reuses them."""
+        jit = self.jit and self.derivatives == "assembled"
+        key = ("ocp-interval", self.M, tuple(self.yc_idx), tuple(self.track_idx), tuple(self.energy_idx), self.tail,
+               bool(np.any(self.effort_w)), float(self.cost.effort_exponent), jit, self.jit_flags if jit else ())
+
+        def build():
+            fns = self._interval_functions()
+            report = None
+            if jit:
+                compiled, report = compile_functions(fns, flags=self.jit_flags)
+                fns.update({k: fn for k, fn in compiled.items() if fn is not None})
+            return fns, report
+
+        return cached(key, self.model, build)
+
     def _build(self) -> None:
         nx, nu, nd, N, nr = self.nx, self.nu, self.nd, self.N, self.n_r
         nb = nx + nu
@@ -595,11 +613,7 @@ class OCP:
         self.n_p = nx + N * nd + N * nr + nu
         w = ca.MX.sym("w", self.n_w)
         P = ca.MX.sym("P", self.n_p)
-        fns = self._interval_functions()
-        self.compile_report = None
-        if self.jit and self.derivatives == "assembled":
-            compiled, self.compile_report = compile_functions(fns, flags=self.jit_flags)
-            fns.update({k: fn for k, fn in compiled.items() if fn is not None})
+        fns, self.compile_report = self._functions()
         self._fns = fns
         self._k = ca.DM(self._constants())
         V, Q = self._windows(w, P)

@@ -204,7 +204,8 @@ class PredictiveController(Controller):
 
         def run(i):
             est = self.estimators_[i]
-            plan, value, res = self.solve(i, est.x_.copy(), est.d_of(obs.d_preview), obs.r_preview, est.u_of(self.u_last_), obs.k)
+            plan, value, res = self.solve(i, est.x_.copy(), est.d_of(obs.d_preview, obs.y), obs.r_preview,
+                                          est.u_of(self.u_last_), obs.k)
             self.mode_counts_[i][res.status] += 1
             outcomes[i] = (plan, value, res)
 

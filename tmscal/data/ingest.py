@@ -18,6 +18,7 @@ import hashlib
 import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pandas as pd
@@ -45,18 +46,19 @@ class _Stream:
     """Channels of one file sharing one time base, all cases of the file at once.
 
     ``t`` (s) and ``case`` (0-based within the file) have one entry per sample; the file's
-    cases are contiguous and in order. ``rows`` maps a sample to its line in the file.
+    cases are contiguous and in order. ``row_of`` maps a sample (before ``perm`` sorted the
+    cases together) to its line in the file.
     """
 
     t: np.ndarray
     case: np.ndarray
     values: dict[str, np.ndarray]
-    first_row: int
+    row_of: Callable[[int], int]
     perm: np.ndarray | None = None
     where: str = ""
 
     def row(self, i: int) -> int:
-        return self.first_row + int(i if self.perm is None else self.perm[i])
+        return self.row_of(int(i if self.perm is None else self.perm[i]))
 
     def case_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """First and one-past-last sample of each case, shape (n_cases,) each."""
@@ -152,11 +154,40 @@ def ingest(
                 cmap = _auto_map(raw, case_column)
             blocks.append(_block(raw, cmap, case_column, step, max_gap, multi_file=len(sources) > 1))
             advance(1)
-    return _assemble(name, blocks, cmap, step, max_gap, case_column, command_line)
+    jitter = None if step is not None else _jitter(blocks)
+    if jitter is not None:  # read again, resampled (the first pass consumed the raw columns)
+        step, reason = jitter
+        blocks = [_block(_read(path, cmap, case_column, sep, decimal), cmap, case_column, step, max_gap,
+                         multi_file=len(sources) > 1) for path in sources]
+    ds = _assemble(name, blocks, cmap, step, max_gap, case_column, command_line)
+    if jitter is not None:
+        ds.provenance["resampling"]["reason"] = reason
+    return ds
+
+
+JITTER_TOLERANCE = 0.05
+"""A time base whose steps all lie within this fraction of their median is *jittered* (a logger
+that samples at about a fixed rate) and is resampled on the median step, rounded to three
+significant digits, with a note; a more irregular one is kept as it is."""
+
+
+def _jitter(blocks: list[_Block]) -> tuple[float, str] | None:
+    """The step to resample a jittered recording on, and the note saying so (None: uniform or irregular)."""
+    steps = [np.diff(b.t)[b.case[1:] == b.case[:-1]] for b in blocks]
+    d = np.concatenate(steps) if steps else np.array([])
+    if not d.size or all(_uniform_step(b.case, b.t) is not None for b in blocks):
+        return None
+    med = float(np.median(d))
+    if not med > 0 or np.max(np.abs(d - med)) > JITTER_TOLERANCE * med:
+        return None
+    step = float(f"{med:.3g}")
+    return step, (f"the time steps vary from {d.min():.6g} to {d.max():.6g} s (jitter of at most {JITTER_TOLERANCE:.0%} "
+                  f"around {med:.6g} s): resampled on a {step:g} s step; pass --resample STEP to choose the step")
 
 
 def ingest_to_store(sources, *, name: str, store=None, force: bool = False, **options) -> tuple[Dataset, Path]:
-    """:func:`ingest`, then save to the store; refuses up front to replace a dataset without ``force``.
+    """:func:`ingest`, then save to the store; refuses up front to replace a dataset without
+    ``force``, or one another process is writing (:func:`tmscal.data.store.writing`).
 
     Returns
     -------
@@ -164,9 +195,10 @@ def ingest_to_store(sources, *, name: str, store=None, force: bool = False, **op
     directory : Path
         Where it was saved.
     """
-    _store.check_free(name, store, force=force)
-    ds = ingest(sources, name=name, **options)
-    return ds, _store.save(ds, store, force=force)
+    with _store.writing(name, store, force=force) as writer:
+        ds = ingest(sources, name=name, **options)
+        writer.stage(ds)
+        return ds, writer.commit()
 
 
 def sources_match(name: str, sources, channel_map=None, store=None) -> bool:
@@ -237,12 +269,14 @@ def _read(path: Path, cmap, case_column, sep, decimal) -> RawSource:
 
 
 def _auto_map(raw: RawSource, case_column) -> cm.ChannelMap:
-    """Every column a channel of role ``output`` in the unit the file states."""
-    time = None if raw.signals else next((n for n in raw.names if _is_time_name(n)), None)
+    """Every column a channel of role ``output`` in the unit the file states (of the columns the
+    reader could read: a .mat file's empty or 2-D variables are not channels)."""
+    readable = [n for n in raw.names if n in raw.columns or n in raw.signals]
+    time = None if raw.signals else next((n for n in readable if _is_time_name(n)), None)
     channels = {}
     if time:
         channels[time] = {"role": "time", "source": time}
-    for n in raw.names:
+    for n in readable:
         if n in (time, case_column):
             continue
         if n in ("case", "t"):
@@ -287,7 +321,9 @@ def _numeric(raw: RawSource, column: str, values: np.ndarray) -> np.ndarray:
         return values
     if values.dtype.kind in "iub":
         return values.astype(float)
-    raise DataError(f"expected numbers, found {values.dtype} values", file=raw.path, column=column, row=raw.first_row)
+    text = pd.to_numeric(pd.Series(values, dtype="object"), errors="coerce").isna().to_numpy() & pd.notna(values)
+    i = int(np.argmax(text)) if text.any() else 0
+    raise DataError(f"expected a number, found {values[i]!r}", file=raw.path, column=column, row=raw.row(i))
 
 
 def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.ChannelSpec) -> np.ndarray:
@@ -311,12 +347,12 @@ def _time_seconds(raw: RawSource, column: str, values: np.ndarray, spec: cm.Chan
             i = int(bad[0])
             raise DataError(
                 f"expected a time in s or an ISO 8601 timestamp, found {values[i]!r}", file=raw.path, column=column,
-                row=raw.first_row + i,
+                row=raw.row(i),
             )
         stamps = pd.DatetimeIndex(stamps)
     missing = np.flatnonzero(stamps.isna())
     if missing.size:
-        raise DataError("missing timestamp", file=raw.path, column=column, row=raw.first_row + int(missing[0]))
+        raise DataError("missing timestamp", file=raw.path, column=column, row=raw.row(missing[0]))
     ns = stamps.as_unit("ns").asi8
     return (ns - ns[0]) * 1e-9
 
@@ -325,7 +361,7 @@ def _case_codes(raw: RawSource, column: str, values: np.ndarray) -> tuple[np.nda
     """Per sample the case index (in order of first appearance) and each case's label."""
     missing = pd.isna(values)
     if missing.any():
-        raise DataError("missing case label", file=raw.path, column=column, row=raw.first_row + int(np.argmax(missing)))
+        raise DataError("missing case label", file=raw.path, column=column, row=raw.row(np.argmax(missing)))
     codes, uniques = pd.factorize(values, sort=False)
     labels = [
         str(int(u)) if isinstance(u, (float, np.floating)) and float(u).is_integer() else str(u) for u in uniques
@@ -349,11 +385,19 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
                 if not np.array_equal(raw.signals[cmap.source_of(n)][0], t):
                     raise DataError("channels of one group have different timestamps", file=raw.path, column=cmap.source_of(n))
             values = {n: raw.signals[cmap.source_of(n)][1] for n in members}
-            out.append(_Stream(t=t, case=np.zeros(len(t), np.int64), values=values, first_row=1, where=f"group {g}"))
+            if not len(t):
+                raise DataError(f"channel group {g} holds no samples", file=raw.path, column=cmap.source_of(members[0]))
+            out.append(_Stream(t=t, case=np.zeros(len(t), np.int64), values=values, row_of=lambda i: i + 1,
+                               where=f"group {g}"))
         return out, [raw.path.stem]
 
     cols = raw.columns
     n_rows = raw.n_rows
+    if case_column and case_column not in cols:
+        raise DataError(f"--case-column {case_column!r}: the file has no such column; it has {', '.join(raw.names)}",
+                        file=raw.path, column=case_column)
+    if n_rows == 0:
+        raise DataError("the file holds no samples", file=raw.path)
     if case_column:
         case, labels = _case_codes(raw, case_column, cols.pop(case_column))
     else:
@@ -380,7 +424,7 @@ def _streams(raw: RawSource, cmap: cm.ChannelMap, case_column: str | None) -> tu
         starts = np.r_[0, np.flatnonzero(np.diff(case)) + 1]
         index = np.arange(n_rows) - np.repeat(starts, np.diff(np.r_[starts, n_rows]))
         t = index * cmap.source.dt
-    return [_Stream(t=t, case=case, values=values, first_row=raw.first_row, perm=perm)], labels
+    return [_Stream(t=t, case=case, values=values, row_of=raw.row, perm=perm)], labels
 
 
 # -- validation ---------------------------------------------------------------------------
@@ -391,6 +435,9 @@ def _check_time(raw: RawSource, column: str, s: _Stream) -> None:
     missing = np.flatnonzero(np.isnan(s.t))
     if missing.size:
         raise DataError("missing time value", file=raw.path, column=column, row=s.row(missing[0]))
+    huge = np.flatnonzero(~(np.abs(s.t) <= MAX_ABS))
+    if huge.size:
+        raise DataError(f"time {float(s.t[huge[0]])!r} s is {_too_large}", file=raw.path, column=column, row=s.row(huge[0]))
     d = np.diff(s.t)
     bad = np.flatnonzero((d <= 0) & (s.case[1:] == s.case[:-1]))
     if bad.size:
@@ -400,6 +447,21 @@ def _check_time(raw: RawSource, column: str, s: _Stream) -> None:
             else f"time goes backwards: {s.t[i + 1]:g} s after {s.t[i]:g} s in row {s.row(i)}"
         )
         raise DataError(f"{what}; timestamps must increase", file=raw.path, column=column, row=s.row(i + 1))
+
+
+MAX_ABS = 1e150
+"""The largest magnitude a sample may have (in its canonical unit): tmscal squares and sums
+samples (errors, Gram matrices), which must stay finite in 64-bit floats."""
+_too_large = f"not finite or larger than {MAX_ABS:g} in magnitude; a sample must be a finite number (leave the cell empty if it is missing)"
+
+
+def _check_finite(raw: RawSource, cmap: cm.ChannelMap, name: str, s: _Stream) -> None:
+    """No infinite or absurdly large value in channel ``name`` (NaN is a gap, filled or refused later)."""
+    v = s.values[name]
+    bad = np.flatnonzero(np.abs(v) > MAX_ABS)  # NaN compares False: gaps are not flagged here
+    if bad.size:
+        raise DataError(f"value {float(v[bad[0]])!r} is {_too_large}", file=raw.path, column=cmap.source_of(name),
+                        row=s.row(bad[0]))
 
 
 def _fill(raw: RawSource, cmap: cm.ChannelMap, s: _Stream, max_gap: int, gaps: dict) -> None:
@@ -429,6 +491,10 @@ def _median_step(s: _Stream) -> float:
     return float(np.median(d)) if d.size else np.inf
 
 
+MAX_RESAMPLED_FACTOR = 100
+"""Resampling may make at most this many times the recorded samples (or a million)."""
+
+
 def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Path):
     """All streams on one grid per case, spanning the time every stream covers.
 
@@ -442,6 +508,13 @@ def _resample(streams: list[_Stream], cmap: cm.ChannelMap, step: float, path: Pa
     if (end < start).any():
         raise DataError(
             f"the channel groups' recordings do not overlap in time in case {int(np.argmax(end < start))}", file=path
+        )
+    n_grid = int(np.sum(np.floor((end - start) / step + 1e-9) + 1))
+    n_source = max(len(s.t) for s in streams)
+    if n_grid > max(MAX_RESAMPLED_FACTOR * n_source, 1_000_000):
+        raise ConfigError(
+            f"{path}: --resample {step:g} s would make {n_grid} samples from {n_source}; choose a step nearer the "
+            f"recording's own ({_median_step(streams[0]):g} s)"
         )
     g_case, t = R.grid(start, end, step)
     # one key for all cases: each case shifted past the previous one's end, so one
@@ -497,6 +570,7 @@ def _block(raw: RawSource, cmap: cm.ChannelMap, case_column, step, max_gap, *, m
             _check_dt(raw, cmap, s)
         for name in list(s.values):
             s.values[name], source_units[name] = _convert(raw, cmap, name, s.values[name])
+            _check_finite(raw, cmap, name, s)
         _fill(raw, cmap, s, max_gap, gaps)
     if step is None:
         case, t, values = _align_exact(streams, raw.path)
@@ -507,7 +581,7 @@ def _block(raw: RawSource, cmap: cm.ChannelMap, case_column, step, max_gap, *, m
         labels = [f"{raw.path.stem}:{label}" for label in labels]
     source = {
         "file": raw.path.name,
-        "path": str(raw.path),
+        "path": str(raw.path.resolve()),
         "sha256": file_sha256(raw.path),
         "bytes": raw.path.stat().st_size,
         "format": raw.format,
@@ -580,7 +654,7 @@ def _assemble(name, blocks: list[_Block], cmap: cm.ChannelMap, step, max_gap, ca
         "command_line": command_line,
         "sources": [dict(b.source, cases=list(range(off, off + len(b.labels)))) for b, off in zip(blocks, offsets)],
         "channel_map": None if cmap.path is None else {
-            "file": Path(cmap.path).name, "path": cmap.path, "sha256": file_sha256(Path(cmap.path)),
+            "file": Path(cmap.path).name, "path": str(Path(cmap.path).resolve()), "sha256": file_sha256(Path(cmap.path)),
         },
         "case_column": case_column,
         "max_gap": max_gap,

@@ -178,8 +178,8 @@ def load_artifact(path, spec: ArtifactSpec) -> Artifact:
         raise NotFoundError(f"artifact {path} does not exist")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=_reject_constant)
-    except (json.JSONDecodeError, ValueError) as exc:
-        raise ArtifactError(f"{path}: not a valid JSON artifact ({exc})") from None
+    except (OSError, ValueError, RecursionError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ArtifactError(f"{path}: not a valid JSON artifact ({type(exc).__name__}: {exc})") from None
     if not isinstance(doc, dict):
         raise ArtifactError(f"{path}: expected a JSON object at the top level")
     schema, version = doc.get("schema"), doc.get("schema_version")
@@ -215,7 +215,7 @@ def _read_arrays(path: Path, info) -> dict[str, np.ndarray]:
     if not isinstance(info, dict) or not isinstance(info.get("file"), str) or not isinstance(info.get("sha256"), str):
         raise ArtifactError(f"{path}: key 'arrays' must hold 'file' and 'sha256'")
     npz = path.parent / info["file"]
-    if npz.parent != path.parent:
+    if npz.parent != path.parent or not info["file"] or info["file"] in (".", ".."):
         raise ArtifactError(f"{path}: key 'arrays.file' must name a file beside the artifact, got {info['file']!r}")
     if not npz.is_file():
         raise ArtifactError(f"{path}: its arrays file {npz.name} is missing")
@@ -227,6 +227,8 @@ def _read_arrays(path: Path, info) -> dict[str, np.ndarray]:
             return {name: z[name] for name in z.files}
     except ValueError as exc:  # object arrays need pickle: refused
         raise ArtifactError(f"{path}: {npz.name} cannot be read without pickle ({exc})") from None
+    except Exception as exc:  # not a zip (BadZipFile), truncated (EOFError, zlib.error), a bad member
+        raise ArtifactError(f"{path}: {npz.name} is not a readable .npz archive ({type(exc).__name__}: {exc})") from None
 
 
 # --- validation ------------------------------------------------------------------------------
@@ -367,11 +369,12 @@ class ModelRecord:
 
 _MODEL_KINDS: dict[str, Callable[[ModelRecord], Model]] = {}
 
-MODEL_KINDS = {"sindy": "tmscal.identify.sindy_model:model_from_record"}
+MODEL_KINDS = {"sindy": "tmscal.identify.sindy.model:model_from_record", "linear": "tmscal.models.linear:model_from_record",
+               "dyno": "tmscal.plants.dyno:model_from_record"}
 """Builders of the shipped model kinds, ``kind -> "module:function"``, imported on first use, so
 :func:`load_model` rebuilds any of them in a fresh process without a prior import."""
 
-MODEL_SCHEMAS = {"tmscal.sindy-model": "tmscal.identify.sindy_model:model_from_artifact"}
+MODEL_SCHEMAS = {"tmscal.sindy-model": "tmscal.identify.sindy.model:model_from_artifact"}
 """Artifacts that store a model's equations in their own schema, ``schema -> "module:function"``;
 the function takes ``(path, *, commands)`` and returns the :class:`Model`."""
 
@@ -473,8 +476,11 @@ def load_model(path, *, commands: bool | None = None) -> Model:
     )
     try:
         model = build(record)
-    except (ValueError, KeyError, IndexError) as exc:
-        raise ArtifactError(f"{art.path}: the {kind!r} builder could not rebuild the model ({exc})") from None
+    except ArtifactError:
+        raise
+    except (ValueError, KeyError, IndexError, TypeError, AttributeError, RuntimeError) as exc:
+        # a payload that passed the schema but not the builder (CasADi raises RuntimeError)
+        raise ArtifactError(f"{art.path}: the {kind!r} builder could not rebuild the model ({type(exc).__name__}: {exc})") from None
     for group in _SIGNAL_GROUPS:
         if tuple(getattr(model, group)) != groups[group]:
             raise ArtifactError(f"{art.path}: the {kind!r} builder made {group} that differ from the stored key {group!r}")
