@@ -12,6 +12,10 @@ ambient, the WLTC). Every controller runs ``--steps`` samples of 1 s through the
 - NMPC: tmscal's (multiple shooting, RK4, assembled exact derivatives, compiled, warm start) and
   do-mpc's orthogonal-collocation MPC (Radau, degree 2: its default) of the same OCP: N intervals
   of 1 s, the stage cost, the terminal tail, the move penalty (do-mpc's ``rterm``) and the box.
+  do-mpc's terminal cost sees only the last state, ours holds the last input over the tail: for
+  do-mpc the tail is a stage cost on the last interval (a time-varying flag), ``terminal_s·ℓ`` at
+  ``x_{N−1} + Φ·f(x_{N−1}, u_{N−1}, d)``, ``Φ = ∫_0^{Δt+τ/2} e^{Js} ds``: for a linear model the
+  same midpoint as ours (``x_N`` is the exponential step from ``x_{N−1}``).
 - MPC: tmscal's condensed Δu-QP (DAQP, OSQP and qpOASES) and do-mpc with the same linearised,
   ZOH-discretised model as a discrete model (an NLP that IPOPT solves), horizon N_p; do-mpc has no
   control horizon, so it optimises every move (its optimum is at least as good as ours).
@@ -31,6 +35,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import expm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -73,18 +78,36 @@ class DoMPC(PredictiveController):
         u = model.set_variable("_u", "u", shape=(m.nu, 1))
         d = model.set_variable("_tvp", "d", shape=(m.nd, 1))
         r = model.set_variable("_tvp", "r", shape=(1, 1))
+        last = model.set_variable("_tvp", "last", shape=(1, 1))  # 1 on the horizon's last interval: the tail
         p = ca.DM(m.p)
+        xp = np.clip(est.x_, mode.x_lower, mode.x_upper)
+        lin_c = linearise(m, xp, np.clip(est.u_of(self.u_last_), mode.u_lower, mode.u_upper), est.d_of(obs.d, obs.y))
         if self.linear is None:
             model.set_rhs("x", m.f(x, u, d, p))
-            y = m.h(x, u, d, p)
+
+            def out(xx):
+                return m.h(xx, u, d, p)
+
+            rate = m.f(x, u, d, p)
         else:
             lin = self.linear
             model.set_rhs("x", lin.x0 + lin.A @ (x - lin.x0) + lin.B @ (u - lin.u0) + lin.Bd @ (d - lin.d0) + lin.offset)
-            y = lin.y0 + lin.C @ (x - lin.x0) + lin.D @ (u - lin.u0) + lin.Dd @ (d - lin.d0)
+
+            def out(xx):
+                return lin.y0 + lin.C @ (xx - lin.x0) + lin.D @ (u - lin.u0) + lin.Dd @ (d - lin.d0)
+
+            rate = lin_c.f0 + lin_c.A @ (x - lin_c.x0) + lin_c.B @ (u - lin_c.u0) + lin_c.Bd @ (d - lin_c.d0)
         iy = {n: i for i, n in enumerate(m.output_names)}
         (name, w), = self.objective.track.items()
-        track = w * (y[iy[name]] - r) ** 2
-        energy = sum(e * y[iy[n]] for n, e in self.objective.energy.items())
+
+        def stage(y):
+            return w * (y[iy[name]] - r) ** 2 + sum(e * y[iy[n]] for n, e in self.objective.energy.items())
+
+        tail = 0
+        if self.terminal_s > 0:
+            nx = m.nx
+            phi = expm(np.block([[lin_c.A, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (self.dt_ + 0.5 * self.terminal_s))[:nx, nx:]
+            tail = last * self.terminal_s * stage(out(x + ca.DM(phi) @ rate))
         model.setup()
         mpc = do_mpc.controller.MPC(model)
         mpc.settings.n_horizon = N
@@ -92,7 +115,7 @@ class DoMPC(PredictiveController):
         mpc.settings.store_full_solution = False
         mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
         # do-mpc sums lterm over the horizon without the step (t_step = 1 s here, as ours integrates h·ℓ)
-        mpc.set_objective(lterm=self.dt_ * (track + energy), mterm=self.terminal_s * track)
+        mpc.set_objective(lterm=self.dt_ * stage(out(x)) + tail, mterm=0 * x[0])
         sig = self.signals_
         span = np.array([sig.u_upper[sig.inputs.index(n)] - sig.u_lower[sig.inputs.index(n)] for n in m.input_names])
         mpc.set_rterm(u=np.full(m.nu, float(self.move_weight)) / span**2)
@@ -106,6 +129,7 @@ class DoMPC(PredictiveController):
             for k in range(N + 1):
                 self.tvp["_tvp", k, "d"] = dd[min(k, len(dd) - 1)]
                 self.tvp["_tvp", k, "r"] = rr[min(k, len(rr) - 1)]
+                self.tvp["_tvp", k, "last"] = 1.0 if k == N - 1 else 0.0
             return self.tvp
 
         mpc.set_tvp_fun(tvp_fun)

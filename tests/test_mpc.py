@@ -184,3 +184,21 @@ def test_the_tail_rows_are_the_linear_model_at_the_tails_midpoint_with_the_last_
         x = lin.step(x, u, d[j])
     sol = solve_ivp(lambda t, z: lin_c.rhs(z, u, d[Np]), (0, tau / 2), x, rtol=1e-11, atol=1e-12)  # the tail, input held
     np.testing.assert_allclose(Y[-3:], lin_c.output(sol.y[:, -1], u, d[Np]), atol=1e-7)
+
+
+def test_the_tail_carries_a_constant_state_disturbance_on_as_its_rate():
+    from scipy.integrate import solve_ivp
+
+    lin_c = linearise(nonlinear_model(), [1, 2, 0.5], [0.3, 0.7], [0.1])
+    dt, Np, tau = 0.5, 4, 6.0
+    lin = discretise(lin_c, dt, "zoh")
+    pred = condensed(lin, Np, 2, [0, 1, 2], (lin_c, tau))
+    b = np.array([0.02, -0.01, 0.03])  # per sample
+    x0, u, d = np.array([1.1, 1.8, 0.4]), np.array([0.2, 0.6]), np.full((Np + 1, 1), 0.3)
+    Y = pred.free(x0, u, d) + pred.Mb @ b
+    x = x0.copy()
+    for _ in range(Np):
+        x = lin.step(x, u, d[0]) + b
+    np.testing.assert_allclose(Y[(Np - 1) * 3:Np * 3], lin_c.output(x, u, d[0]), atol=1e-9)
+    sol = solve_ivp(lambda t, z: lin_c.rhs(z, u, d[0]) + b / dt, (0, tau / 2), x, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(Y[-3:], lin_c.output(sol.y[:, -1], u, d[0]), atol=1e-7)

@@ -3,17 +3,19 @@
 Each sample the controller solves, per mode (:mod:`tmscal.control.predictive`), the
 direct-multiple-shooting OCP of :class:`~tmscal.control.ocp.OCP` over ``N`` intervals of ``h = T/N``::
 
-    min   Σ_k h·ℓ(x_{k+1}, u_k, d_k, r_k) + T_tail·Σ_j w_j (y_j(x_N) − r_j)² + Σ_k Σ_i m_i ((u_{k,i} − u_{k−1,i})/s_i)²
+    min   Σ_k h·ℓ(x_{k+1}, u_k, d_k, r_k) + T_tail·ℓ(x_mid, u_{N−1}, d_{N−1}, r_N) + Σ_k Σ_i m_i ((u_{k,i} − u_{k−1,i})/s_i)²
     s.t.  x_0 = x̂,  x_{k+1} = F(x_k, u_k, d_k)          (RK4, M sub-steps chosen from the eigenvalues)
           u_lo ≤ u_k ≤ u_hi,  x_lo ≤ x_k ≤ x_hi          (the mode's trusted box; relaxed to admit x̂)
           y_lo ≤ y(x_{k+1}) ≤ y_hi                       (``limits``: path constraints on outputs)
 
 with ``ℓ`` the run's stage cost (:class:`~tmscal.control.objective.Objective`: tracking and
 priced power outputs), ``s_i`` each input's physical range (the move penalty is on inputs
-normalised to [0, 1]) and a terminal cost standing for the tracking error held over a tail of
-``T_tail`` seconds after the horizon: a horizon of minutes is short against a battery's time
-constant of a quarter of an hour, and without it the plan does not see what cooling now is worth
-later.
+normalised to [0, 1]) and a terminal cost for a tail of ``T_tail`` seconds after the horizon with
+the last inputs held, its stage cost priced at the tail's midpoint ``x_mid = x_N + Φ·f(x_N, u_{N−1},
+d_{N−1})``, ``Φ = ∫_0^{T_tail/2} e^{Js} ds`` (:attr:`tmscal.control.ocp.Cost.terminal_s`): a horizon
+of minutes is short against a battery's time constant of a quarter of an hour, and without it the
+plan does not see what cooling now is worth later (a tail on the last error alone, tried first,
+left the plan never starting the chiller: within two minutes the battery barely responds).
 
 The OCP is built once per mode on the first sample (CasADi functions, compiled to C and cached
 on disk when a compiler is there), with ``x̂``, the previous input and the disturbance and
@@ -74,7 +76,7 @@ class NMPC(PredictiveController):
         Weight of the squared move of each normalised input per interval (one number for all, or
         per input name).
     terminal_s : float
-        Tail T_tail of the terminal tracking cost, s (0: none).
+        Tail T_tail after the horizon, s (0: none; see the module docstring).
     limits : dict, optional
         ``{name: (lo, hi)}`` on model states (bounds) or outputs (path constraints), ``None`` for no
         bound on a side.
