@@ -506,17 +506,18 @@ class MPC(PredictiveController):
         mqp.A = np.vstack(rows_A)
         mqp.H = H
 
-    def _bias(self, index, x0, u_prev, d0) -> np.ndarray:
-        """The filtered one-step model error on the measured states (``offset_free_s``), shape (n_x,)."""
+    def _bias(self, index, x0, u_prev, d0, k) -> np.ndarray:
+        """The filtered one-step model error on the measured states (``offset_free_s``), shape (n_x,);
+        updated only from a solve at the sample before (a mode not solved every sample keeps its bias)."""
         mqp, lin = self.mqp_[index], self.mqp_[index].pred.lin
         measured = self.estimators_[index].measured
         b = mqp.info.setdefault("bias", np.zeros(lin.A.shape[0]))
         prev = mqp.info.get("previous")
-        if prev is not None:
+        if prev is not None and prev[2] == k - 1:
             err = np.asarray(x0, float) - lin.step(prev[0], u_prev, prev[1]) - b
             a = min(1.0, self.dt_ / self.offset_free_s)
             b[measured] += a * err[measured]
-        mqp.info["previous"] = (np.asarray(x0, float).copy(), np.asarray(d0, float).copy())
+        mqp.info["previous"] = (np.asarray(x0, float).copy(), np.asarray(d0, float).copy(), k)
         return b
 
     def solve(self, index, x0, d, r, u_prev, k):
@@ -529,7 +530,7 @@ class MPC(PredictiveController):
         ns = len(info["used"])
         Yf = pred.free(x0, u_prev, d[np.minimum(np.arange(Np + 1), len(d) - 1)])
         if self.offset_free_s > 0:
-            Yf = Yf + pred.Mb @ self._bias(index, x0, u_prev, d[0])
+            Yf = Yf + pred.Mb @ self._bias(index, x0, u_prev, d[0], k)
         if not (np.all(np.isfinite(Yf)) and np.all(np.isfinite(mqp.H))) or np.max(np.abs(Yf), initial=0.0) > 1e9:
             return np.zeros((0, nu)), math.inf, SolveResult(False, "prediction_diverges", 0, 0.0,
                                                              "the linearised model's prediction over the horizon blows up")
