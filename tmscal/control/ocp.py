@@ -90,6 +90,19 @@ class Cost:
         Input name -> weight ``m_i`` of ``((u_k − u_{k−1})/s_i)²`` per interval.
     scale : dict of str to float
         Input name -> ``s_i`` (its full range); inputs not named use the OCP's bounds' range.
+    energy : dict of str to float
+        Output name -> price ``p_j`` of ``y_j`` per second: an output that is a power (kW) priced per
+        kJ, so that what the actuators cost is what the model says they draw (e.g. a chiller's
+        compressor power), integrated over time like the tracking.
+    terminal_s : float
+        A tail of ``terminal_s`` seconds after the horizon, priced: the inputs held at their last
+        value, the stage cost (tracking and energy) over the tail taken as ``terminal_s`` times its
+        value at the tail's midpoint state ``x_N + Φ·f(x_N, u_{N−1}, d_{N−1})``, with
+        ``Φ = ∫_0^{τ/2} e^{Js} ds`` (an exponential-Euler step over half the tail, ``J = ∂f/∂x`` at
+        the OCP's first substep point: the fast modes go to their quasi-steady state, the slow ones
+        move by ``(τ/2)·f``). For a receding-horizon controller whose horizon is short against the
+        plant's slow modes (a battery's quarter of an hour): without it, a plan does not see what a
+        state reached at the horizon's end is worth later. 0: none.
     """
 
     track: dict[str, float] = field(default_factory=lambda: {"T_1": 1.0})
@@ -97,16 +110,20 @@ class Cost:
     effort_exponent: float = 3.0
     moves: dict[str, float] = field(default_factory=dict)
     scale: dict[str, float] = field(default_factory=dict)
+    energy: dict[str, float] = field(default_factory=dict)
+    terminal_s: float = 0.0
 
     def check(self, model: Model) -> None:
         for what, names, known in (("track", self.track, model.output_names), ("effort", self.effort, model.input_names),
-                                   ("moves", self.moves, model.input_names)):
+                                   ("moves", self.moves, model.input_names), ("energy", self.energy, model.output_names)):
             bad = [n for n in names if n not in known]
             if bad:
-                raise ConfigError(f"cost.{what}: {bad} are not {'outputs' if what == 'track' else 'inputs'} of model "
-                                  f"{model.name!r} ({', '.join(known)})")
+                raise ConfigError(f"cost.{what}: {bad} are not {'outputs' if what in ('track', 'energy') else 'inputs'} "
+                                  f"of model {model.name!r} ({', '.join(known)})")
         if not self.track:
             raise ConfigError("cost.track names no output to track")
+        if not (np.isfinite(self.terminal_s) and self.terminal_s >= 0):
+            raise ConfigError(f"cost.terminal_s must be >= 0, got {self.terminal_s}")
 
     def input_scale(self, model: Model, u_lo, u_hi) -> np.ndarray:
         """``s_i`` per input, shape (n_u,)."""
@@ -130,8 +147,14 @@ def cost_weights(cost: Cost, model: Model):
     return w, idx, e, m
 
 
-def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s) -> dict:
-    """The objective's terms ``{tracking, effort, moves, total}`` of a trajectory.
+def energy_weights(cost: Cost, model: Model):
+    """``(p (n_e,), energy_index (n_e,))``: the prices of :attr:`Cost.energy` and their outputs."""
+    return (np.array(list(cost.energy.values()), dtype=float),
+            np.array([model.output_names.index(n) for n in cost.energy], dtype=int))
+
+
+def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s, y_energy=None, y_tail=None) -> dict:
+    """The objective's terms ``{tracking, effort, moves, energy, terminal, total}`` of a trajectory.
 
     Parameters
     ----------
@@ -146,14 +169,27 @@ def evaluate_cost(cost: Cost, model: Model, dt: float, y_track, u, r, u_prev, s)
     u_prev : array_like, shape (n_u,)
     s : array_like, shape (n_u,)
         Each input's scale (:meth:`Cost.input_scale`).
+    y_energy : array_like, shape (N, n_e), optional
+        The priced outputs (:attr:`Cost.energy` order) at the end of each interval.
+    y_tail : array_like, shape (n_y,), optional
+        All outputs at the tail's midpoint (:attr:`Cost.terminal_s`).
     """
     w, _, e, m = cost_weights(cost, model)
     y_track, u, r = (np.asarray(a, dtype=float) for a in (y_track, u, r))
     tracking = float(dt * np.sum(w * (y_track - r) ** 2))
+    terminal = 0.0
+    if y_tail is not None and cost.terminal_s > 0 and len(y_track):
+        p, idx = energy_weights(cost, model)
+        yt = np.asarray(y_tail, dtype=float)
+        track_idx = [model.output_names.index(n) for n in cost.track]
+        terminal = float(cost.terminal_s * (np.sum(w * (yt[track_idx] - r[-1]) ** 2) + np.sum(p * yt[idx])))
     effort = float(dt * np.sum(e * np.abs(u / s) ** cost.effort_exponent))
     du = np.diff(np.vstack([np.asarray(u_prev, dtype=float)[None, :], u]), axis=0) / s
     moves = float(np.sum(m * du**2))
-    return {"tracking": tracking, "effort": effort, "moves": moves, "total": tracking + effort + moves}
+    p, _ = energy_weights(cost, model)
+    energy = float(dt * np.sum(p * np.asarray(y_energy, dtype=float))) if y_energy is not None and p.size else 0.0
+    return {"tracking": tracking, "effort": effort, "moves": moves, "energy": energy, "terminal": terminal,
+            "total": tracking + effort + moves + energy + terminal}
 
 
 @dataclass
@@ -296,6 +332,7 @@ class WarmStart:
         """Shifted by ``steps`` intervals (for the next receding-horizon step): each node's values move
         ``steps`` nodes earlier, the last interval's are repeated at the end."""
         nb, N, nx = ocp.nx + ocp.nu, ocp.N, ocp.nx
+        steps = min(int(steps), N)  # older than the horizon: every node is the last one's
 
         def shift_w(v):  # [x_k u_k] blocks, then x_N: the last block becomes [x_N u_{N-1}]
             blocks = v[: N * nb].reshape(N, nb)
@@ -395,6 +432,8 @@ class OCP:
         differentiation of the whole NLP.
     options : dict, optional
         IPOPT options over :data:`IPOPT_DEFAULTS`.
+    warm_options : dict, optional
+        IPOPT options of a warm-started solve over :data:`WARM_START_OPTIONS` (and ``options``).
     jit : bool
         Compile the per-interval functions to C, cached on disk (:mod:`tmscal.models.compiled`; about
         13x faster to evaluate, tens of seconds to compile the first time); without a compiler they
@@ -410,7 +449,8 @@ class OCP:
 
     def __init__(self, model: Model, *, horizon: float, intervals: int, cost: Cost, bounds: Bounds,
                  substeps: int | None = None, substep_points=None, scale: bool = True,
-                 derivatives: str = "assembled", options: dict | None = None, jit: bool = False,
+                 derivatives: str = "assembled", options: dict | None = None, warm_options: dict | None = None,
+                 jit: bool = False,
                  jit_flags=DEFAULT_FLAGS):
         t0 = time.perf_counter()
         if not (horizon > 0 and int(intervals) >= 1):
@@ -431,14 +471,38 @@ class OCP:
             self.substep_choice = SubstepChoice(int(substeps), self.dt, float("nan"), "",
                                                 f"M = {int(substeps)} given (Δt = {self.dt:g} s)")
         self.M = self.substep_choice.substeps
+        self.tail = cost.terminal_s > 0
+        self.tail_phi = self._tail_matrix(substep_points[0] if substep_points else None) if self.tail else None
         self.options = {**IPOPT_DEFAULTS, **(options or {})}
+        self.warm_options = {**WARM_START_OPTIONS, **(warm_options or {})}
         self.track_w, self.track_idx, self.effort_w, self.move_w = cost_weights(cost, model)
+        self.energy_p, self.energy_idx = energy_weights(cost, model)
         self.n_r = len(self.track_idx)
         self.s_u = cost.input_scale(model, bounds.u_lo, bounds.u_hi)
         self._set_scaling()
         self._build()
         self._solvers: dict[bool, ca.Function] = {}
         self.build_s = time.perf_counter() - t0
+
+    def _tail_matrix(self, point) -> np.ndarray:
+        """``Φ = ∫_0^{τ/2} e^{Js} ds`` with ``J = ∂f/∂x`` at ``point = (label, x, u, d)`` (default the
+        bounds' midpoint), from the matrix exponential of ``[[J, I], [0, 0]]·τ/2``."""
+        from scipy.linalg import expm
+
+        from tmscal.models.linearise import linearise
+
+        m, b = self.model, self.bounds
+        if point is None:
+            point = ("bounds midpoint", _mid(b.x_lo, b.x_hi, m.bounds("states")), 0.5 * (b.u_lo + b.u_hi), np.zeros(m.nd))
+        _, x, u, d = point
+        J = linearise(m, x, u, d).A
+        nx = m.nx
+        E = expm(np.block([[J, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (0.5 * self.cost.terminal_s))
+        phi = E[:nx, nx:]
+        if not np.all(np.isfinite(phi)):
+            raise ConfigError(f"OCP: the terminal tail's matrix is not finite at {point[0]} (an unstable mode over "
+                              f"{self.cost.terminal_s:g} s?); use a shorter cost.terminal_s")
+        return phi
 
     # scaling -------------------------------------------------------------------------------
     def _set_scaling(self) -> None:
@@ -464,24 +528,27 @@ class OCP:
         model's parameters (inputs, not constants, so one compiled function serves every horizon,
         bound, weight and parameter set of a model)."""
         return np.concatenate([[self.dt, 1.0 / self.T], self.x_off, self.x_sc, self.u_off,
-                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.model.p])
+                               self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.model.p,
+                               self.energy_p, [self.cost.terminal_s] if self.tail else [],
+                               self.tail_phi.T.ravel() if self.tail else []])
 
     def _interval_functions(self) -> dict:
         """Per-interval SX functions of ``v = [xs_k; us_k; xs_{k+1}]``, ``q = [d_k; r_k]`` and the
         constants: ``F -> ([c; yc], L)``, ``J = d[c; yc]/dv``, ``G = dL/dv``, ``H = triu ∇²(σL + λ·[c; yc])``."""
         m, nx, nu, nd, nyc, nr = self.model, self.nx, self.nu, self.nd, self.n_yc, self.n_r
         v = ca.SX.sym("v", 2 * nx + nu)
-        q = ca.SX.sym("q", nd + nr)
+        q = ca.SX.sym("q", nd + nr + 1)
         k = ca.SX.sym("k", len(self._constants()))
         parts, i = {}, 0
         for name, n in (("dt", 1), ("invT", 1), ("x_off", nx), ("x_sc", nx), ("u_off", nu), ("u_sc", nu),
-                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(m.p))):
+                        ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(m.p)),
+                        ("price", len(self.energy_idx)), ("tau", int(self.tail)), ("phi", nx * nx if self.tail else 0)):
             parts[name], i = k[i : i + n], i + n
         xs, us, xn_s = v[:nx], v[nx : nx + nu], v[nx + nu :]
         x = parts["x_off"] + parts["x_sc"] * xs
         u = parts["u_off"] + parts["u_sc"] * us
         xn = parts["x_off"] + parts["x_sc"] * xn_s
-        d, r = q[:nd], q[nd:]
+        d, r, tail = q[:nd], q[nd : nd + nr], q[nd + nr]  # tail: 1 on the last interval (Cost.terminal_s), else 0
         p = parts["p"]
         h = parts["dt"] / self.M
         xe = x
@@ -496,6 +563,15 @@ class OCP:
         yc = (y[self.yc_idx.tolist()] - parts["y_off"]) / parts["y_sc"] if nyc else ca.SX(0, 1)
         err = y[self.track_idx.tolist()] - r
         L = parts["dt"] * ca.dot(parts["w"], err**2)
+        if self.energy_idx.size:
+            L += parts["dt"] * ca.dot(parts["price"], y[self.energy_idx.tolist()])
+        if self.tail:
+            x_mid = xn + ca.mtimes(ca.reshape(parts["phi"], nx, nx), m.f(xn, u, d, p))
+            y_mid = m.h(x_mid, u, d, p)
+            ell = ca.dot(parts["w"], (y_mid[self.track_idx.tolist()] - r) ** 2)
+            if self.energy_idx.size:
+                ell += ca.dot(parts["price"], y_mid[self.energy_idx.tolist()])
+            L += tail * parts["tau"] * ell
         if np.any(self.effort_w):
             L += parts["dt"] * ca.dot(parts["e"], ca.constpow(ca.fabs(u / parts["s"]), float(self.cost.effort_exponent)))
         L = L * parts["invT"]
@@ -515,8 +591,8 @@ class OCP:
         """The per-interval functions (compiled when asked), built once per process for a model,
         sub-step count and structure: a sweep of horizons and bounds reuses them."""
         jit = self.jit and self.derivatives == "assembled"
-        key = ("ocp-interval", self.M, tuple(self.yc_idx), tuple(self.track_idx), bool(np.any(self.effort_w)),
-               float(self.cost.effort_exponent), jit, self.jit_flags if jit else ())
+        key = ("ocp-interval", self.M, tuple(self.yc_idx), tuple(self.track_idx), tuple(self.energy_idx), self.tail,
+               bool(np.any(self.effort_w)), float(self.cost.effort_exponent), jit, self.jit_flags if jit else ())
 
         def build():
             fns = self._interval_functions()
@@ -562,7 +638,9 @@ class OCP:
         V = ca.vertcat(Z, Xnext)
         D = ca.reshape(P[nx : nx + N * nd], nd, N)
         R = ca.reshape(P[nx + N * nd : nx + N * nd + N * nr], nr, N)
-        return V, ca.vertcat(D, R)
+        tail = np.zeros((1, N))
+        tail[0, -1] = 1.0
+        return V, ca.vertcat(D, R, ca.DM(tail))
 
     def _move_cost(self, w, P):
         """``Σ_i m_i Σ_k ((u_k − u_{k−1})/s_i)² / T`` in the scaled variables."""
@@ -639,7 +717,7 @@ class OCP:
     def solver(self, warm: bool = False) -> ca.Function:
         """The IPOPT solver (built on first use; a second one with warm-start options)."""
         if warm not in self._solvers:
-            ipopt = {**self.options, **(WARM_START_OPTIONS if warm else {})}
+            ipopt = {**self.options, **(self.warm_options if warm else {})}
             opts = {"ipopt": ipopt, "print_time": False, "error_on_fail": False, "calc_lam_p": False, **self._custom}
             self._solvers[warm] = ca.nlpsol(f"ocp{'_warm' if warm else ''}", "ipopt", self._nlp, opts)
         return self._solvers[warm]
@@ -772,8 +850,15 @@ class OCP:
         lam_blocks = lam_g[self.nx :].reshape(self.N, self.ng_k)
         g = np.asarray(sol["g"]).reshape(-1)
         cont = g[self.nx :].reshape(self.N, self.ng_k)[:, : self.nx] * self.x_sc
-        terms = evaluate_cost(self.cost, self.model, self.dt, Y[1:, self.track_idx], U, r, u_prev, self.s_u) if ok else \
-            {"tracking": math.nan, "effort": math.nan, "moves": math.nan, "total": math.nan}
+        y_tail = None
+        if ok and self.tail:
+            dN = d[-1] if self.nd else np.zeros(0)
+            x_mid = X[-1] + self.tail_phi @ self.model.rhs(X[-1], U[-1], dN)
+            y_tail = self.model.output(x_mid, U[-1], dN)
+        terms = evaluate_cost(self.cost, self.model, self.dt, Y[1:, self.track_idx], U, r, u_prev, self.s_u,
+                              Y[1:, self.energy_idx], y_tail) if ok else \
+            {"tracking": math.nan, "effort": math.nan, "moves": math.nan, "energy": math.nan, "terminal": math.nan,
+             "total": math.nan}
         iters = int(stats.get("iter_count", 0))
         return OCPResult(
             success=status in IPOPT_SUCCESS, status=status, iterations=iters, wall_s=wall,
@@ -790,7 +875,7 @@ class OCP:
                 "substeps_reason": self.substep_choice.reason, "n_w": self.n_w, "n_g": self.n_g,
                 "n_path_constraints": self.n_yc * self.N, "scaled": self.scaled, "derivatives": self.derivatives,
                 "compiled": self.compile_report.to_dict() if self.compile_report else None,
-                "ipopt": dict(self.options), "build_s": self.build_s}
+                "ipopt": dict(self.options), "ipopt_warm": {**self.options, **self.warm_options}, "build_s": self.build_s}
 
 
 # --- helpers ---------------------------------------------------------------------------------
