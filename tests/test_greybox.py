@@ -17,7 +17,7 @@ from tmscal.identify.greybox import engine as E
 from tmscal.identify.greybox import exchanger as X
 from tmscal.identify.greybox import heater as H
 from tmscal.identify.greybox.lsq import identifiability
-from tmscal.identify.greybox.steady import bridged, rolling_slope
+from tmscal.identify.greybox.steady import bridged, detect, noise_sd, rolling_slope, slope_limits, slope_sd
 from tmscal.models.simulate import simulate
 from tmscal.plants import dyno as D
 
@@ -257,6 +257,67 @@ def test_steady_detection_slope_and_bridging():
     b = bridged(mask, 5)
     assert b[:23].all() and not b[23:63].any()
     assert t.size == 300
+
+
+def _two_holds(sigma: float, seed: int = 3):
+    """One case, two holds of a first-order approach: hold 0 (1000 s) 55 -> 50 K with τ = 50 s, settled
+    (end slope ~1e-9 K/s); hold 1 (600 s) 53 -> 52 K with τ = 400 s, still drifting (end slope
+    -(1/400)·e^(-539.5/400) ≈ -6.5e-4 K/s at the last window's middle); white noise of sd ``sigma``."""
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    t = np.arange(1600.0)
+    y = np.where(t < 1000, 50 + 5 * np.exp(-t / 50), 52 + np.exp(-(t - 1000) / 400))
+    y = y + sigma * np.random.default_rng(seed).standard_normal(t.size)
+    frame = pd.DataFrame({"t": t, "y": y, "Q": np.where(t < 1000, 1.0, 2.0)})
+    ds = SimpleNamespace(dt=1.0, table=frame, channel_names=list(frame.columns), case_slices=lambda: [slice(0, t.size)])
+    return ds, frame
+
+
+def test_steady_slope_limit_follows_the_measured_noise():
+    # the slope sd of white noise over W samples, by hand: 0.2·sqrt(12 / (120·(120² − 1))) = 5.2705e-4 K/s
+    assert slope_sd(0.2, 120, 1.0) == pytest.approx(0.2 * np.sqrt(12 / (120 * 14399)), rel=1e-12)
+    assert slope_sd(0.2, 120, 1.0) == pytest.approx(5.2705e-4, rel=1e-4)
+    # and it is what the rolling slope of white noise shows
+    e = 0.2 * np.random.default_rng(0).standard_normal(20000)
+    assert np.nanstd(rolling_slope(e, 120, 1.0)) == pytest.approx(5.2705e-4, rel=0.05)
+    assert noise_sd(e) == pytest.approx(0.2, rel=0.03)
+    noisy, clean = _two_holds(0.2)[1], _two_holds(0.0)[1]
+    lim, sig = slope_limits([noisy], ["y"], 120, 1.0, 3.0, 1e-6)
+    assert sig["y"] == pytest.approx(0.2, rel=0.05) and lim["y"] == pytest.approx(3 * 5.2705e-4, rel=0.05)
+    lim, sig = slope_limits([clean], ["y"], 120, 1.0, 3.0, 1e-6)
+    assert sig["y"] < 1e-4 and lim["y"] == 1e-6  # noise-free: the floor
+
+
+def test_steady_slope_setting_is_auto_or_a_positive_number():
+    from pydantic import ValidationError
+
+    from tmscal.identify.greybox.recipe import SteadySpec
+
+    assert SteadySpec().slope_K_s == "auto" and SteadySpec(slope_K_s=2e-3).slope_K_s == 2e-3
+    with pytest.raises(ValidationError, match="positive number of K/s"):
+        SteadySpec(slope_K_s=-1.0)
+
+
+def test_steady_holds_accepted_as_computed_by_hand():
+    # noise-free: limit 1e-6 K/s -> hold 0 (end slope ~1e-9) kept, hold 1 (6.5e-4) rejected; the point is
+    # the window ending at the hold's last sample, its mean the asymptote 50 K
+    ds, frame = _two_holds(0.0)
+    lim, _ = slope_limits([frame], ["y"], 120, 1.0, 3.0, 1e-6)
+    pts = detect(ds, [0], lim, ["Q"], 120.0)
+    assert [(p.start, p.stop) for p in pts] == [(880, 1000)]
+    assert pts[0].mean["y"] == pytest.approx(50.0, abs=1e-6)
+    # the old fixed 2e-3 K/s keeps hold 1 too, a quarter kelvin off its asymptote 52 K
+    pts = detect(ds, [0], {"y": 2e-3}, ["Q"], 120.0)
+    assert len(pts) == 2 and pts[1].mean["y"] - 52.0 == pytest.approx(np.exp(-(np.arange(480, 600)) / 400).mean(), rel=1e-9)
+    assert 0.2 < pts[1].mean["y"] - 52.0 < 0.3
+    # 0.2 K noise: limit 3 sds = 1.58e-3 K/s > 6.5e-4: both holds kept, each one point
+    ds, frame = _two_holds(0.2)
+    lim, _ = slope_limits([frame], ["y"], 120, 1.0, 3.0, 1e-6)
+    pts = detect(ds, [0], lim, ["Q"], 120.0)
+    assert len(pts) == 2 and pts[0].stop <= 1000 < pts[1].start
+    assert pts[0].mean["y"] == pytest.approx(50.0, abs=3 * 0.2 / np.sqrt(120))
 
 
 def test_engine_store_versions_never_overwrite(tmp_path, capsys):

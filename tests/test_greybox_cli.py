@@ -60,3 +60,16 @@ def test_dyno_recipe_meets_its_targets(tmp_path):
     run(["identify", str(RECIPES / "dyno-greybox.toml"), "--out", str(out), "--store", str(tmp_path / "s"), "-q"])
     m = _summary(out, "dyno-greybox")["metrics"]
     assert m["validation_rmse_coolant_K"] <= 1.2 and m["validation_rmse_oil_K"] <= 2.2
+
+
+@pytest.mark.slow
+def test_ideal_campaign_recovers_every_identifiable_parameter_within_2_percent(tmp_path):
+    # noise-free grey-box plant: the noise-derived slope limits fall to their floor and keep only settled holds
+    st, out = tmp_path / "s", tmp_path / "r"
+    assert run(["datasets", "make", "dyno", "--ideal", "--noise", "0", "--dataset", "dyno-ideal", "--store", str(st)]) in (0, 1)
+    run(["identify", str(RECIPES / "dyno-greybox-quick.toml"), "--dataset", "dyno-ideal", "--store", str(st),
+         "--out", str(out), "-q"])
+    m = _summary(out, "dyno-greybox-quick")["metrics"]
+    assert m["steady_state"]["slope_limits"]["T_eng_out_c"] == 1e-6 and m["n_steady_points"] >= 12
+    errs = {k: abs(p["rel_error"]) for k, p in m["parameters"].items() if p["identifiable"] and p["rel_error"] is not None}
+    assert len(errs) >= 35 and max(errs.values()) <= 0.02, sorted(errs.items(), key=lambda kv: -kv[1])[:3]

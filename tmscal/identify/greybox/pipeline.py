@@ -34,7 +34,7 @@ from tmscal.identify.greybox.loop import STEADY_PARAMS as LOOP_PARAMS
 from tmscal.identify.greybox.loop import fit_loop, loop_functions
 from tmscal.identify.greybox.lsq import ParamFit, identifiability
 from tmscal.identify.greybox.recipe import GreyboxRecipe
-from tmscal.identify.greybox.steady import SteadyPoint, detect
+from tmscal.identify.greybox.steady import SteadyPoint, detect, slope_limits
 from tmscal.models.protocol import Model
 from tmscal.models.simulate import simulate
 from tmscal.plants import dyno as D
@@ -214,17 +214,29 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
     with prog.task("grey-box identification", total=8) as advance:
         # 1. steady-state detection
         st = recipe.steady_state
-        monitored = {t: st.slope_K_s for t in [*D.TEMPERATURES, "T_cw_in"]}
-        monitored.update({"gamma_c": st.slope_gamma_s, "gamma_o": st.slope_gamma_s})
         t0 = time.perf_counter()
+        temps = [*D.TEMPERATURES, "T_cw_in"]
+        if st.slope_K_s == "auto":
+            W = max(2, round(st.window_s / dt))
+            monitored, sigmas = slope_limits([frame(i) for i in steady_cases], temps, W, dt, st.significance,
+                                             st.slope_floor_K_s)
+            rule = (f"{st.significance:g} sds of each channel's noise over the window, at least "
+                    f"{st.slope_floor_K_s:g} K/s")
+        else:
+            monitored, sigmas = {t: float(st.slope_K_s) for t in temps}, {}
+            rule = "fixed by the recipe"
+        monitored.update({"gamma_c": st.slope_gamma_s, "gamma_o": st.slope_gamma_s})
         points = detect(ds, steady_cases, monitored, list(st.held), st.window_s)
         detect_s = time.perf_counter() - t0
         if len(points) < st.min_points:
             raise DataError(
                 f"dataset {ds.name!r}: {len(points)} steady points found in the steady campaign, fewer than "
-                f"[steady_state] min_points = {st.min_points}; loosen slope_K_s ({st.slope_K_s:g} K/s) or window_s")
+                f"[steady_state] min_points = {st.min_points} (temperature slope limits {rule}: "
+                f"{min(monitored[t] for t in temps):.3g} to {max(monitored[t] for t in temps):.3g} K/s); "
+                f"set slope_K_s to a number, lower significance or change window_s")
         run.steps.append(Step("steady-state detection", wall_s=detect_s,
-                              detail={"n_points": len(points), "window_s": st.window_s, "slope_K_s": st.slope_K_s}))
+                              detail={"n_points": len(points), "window_s": st.window_s, "rule": rule,
+                                      "slope_limits": {t: monitored[t] for t in temps}, "noise_sd": sigmas}))
         mean = lambda k: np.array([p.mean[k] for p in points])  # noqa: E731
         advance(1)
 

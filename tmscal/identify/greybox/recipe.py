@@ -45,11 +45,24 @@ class FluidSpec(Section):
 
 class SteadySpec(Section):
     window_s: float = Field(default=120.0, gt=0, description="the trailing window a slope is fitted over")
-    slope_K_s: float = Field(default=2e-3, gt=0, description="largest |slope| of every temperature, K/s")
+    slope_K_s: float | Literal["auto"] = Field(
+        default="auto", description="largest |slope| of every temperature, K/s; \"auto\": `significance` slope sds "
+                                    "of each channel's measured noise over the window, at least `slope_floor_K_s`")
+    significance: float = Field(default=3.0, gt=0, description="with slope_K_s = \"auto\": a slope above this many "
+                                                                "sds of what the channel's noise gives is a drift")
+    slope_floor_K_s: float = Field(default=1e-6, gt=0, description="with slope_K_s = \"auto\": the smallest limit, K/s "
+                                                                    "(noise-free data)")
     slope_gamma_s: float = Field(default=1e-4, gt=0, description="largest |slope| of the bypass ratios, 1/s")
     held: list[str] = Field(default_factory=lambda: ["N", "L", "Q_ht_c", "Q_ht_o"],
                             description="channels that must be constant over the window")
     min_points: int = Field(default=12, ge=1, description="fewer steady points than this is an error")
+
+    @field_validator("slope_K_s")
+    @classmethod
+    def _positive(cls, v):
+        if v != "auto" and not v > 0:
+            raise ValueError(f"slope_K_s must be \"auto\" or a positive number of K/s, got {v!r}")
+        return v
 
 
 class ExchangerSpec(Section):

@@ -83,11 +83,13 @@ def document(res: GreyboxResult, m: dict, entry=None) -> Document:
     doc = Document(f"identify greybox: {res.recipe.name}")
     doc.section("Headline", *_headline(res, m, entry))
     doc.section("Parameters").tables.append(_parameter_table(res, m))
+    det = res.step("steady-state detection").detail
+    lim = det["slope_limits"].values()
     s = doc.section("Steady-state detection",
-                    f"Window {res.recipe.steady_state.window_s:g} s, every temperature's slope below "
-                    f"{res.recipe.steady_state.slope_K_s:g} K/s and the bypass ratios' below "
-                    f"{res.recipe.steady_state.slope_gamma_s:g} /s, speed, load and heaters constant: "
-                    f"{len(res.steady_points)} steady points.")
+                    f"Window {res.recipe.steady_state.window_s:g} s, every temperature's slope below its limit "
+                    f"({det['rule']}: {min(lim):.3g} to {max(lim):.3g} K/s) and the bypass ratios' below "
+                    f"{res.recipe.steady_state.slope_gamma_s:g} /s, speed, load and heaters constant; one point per "
+                    f"run of steady samples, its last window: {len(res.steady_points)} steady points.")
     s.tables.append(_steady_table(res))
     for step in res.steps:
         if step.name in ("steady-state detection", "validation"):

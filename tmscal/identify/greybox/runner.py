@@ -67,6 +67,7 @@ def metrics(res: GreyboxResult) -> dict:
         "baseline_rmse_oil_K": baseline_rmse(res, "T_eng_out_o"),
         "validation": {v.name: {"status": v.status, "rmse_K": v.rmse} for v in res.validation},
         "n_steady_points": len(res.steady_points),
+        "steady_state": {k: res.step("steady-state detection").detail[k] for k in ("rule", "slope_limits", "noise_sd")},
         "steps": {s.name: {"status": s.status, "wall_s": s.wall_s} for s in res.steps},
         "refined": bool(res.refine and res.refine.get("kept")),
         "wall_s": res.stage_s,

@@ -5,6 +5,15 @@ monitored channel's least-squares slope stays below its threshold and every held
 (speed, load, heater powers: set points of the rig) is constant. Each run of steady samples
 gives one steady point: the means over the last ``window`` samples of the run (the most settled
 part), so a long hold is one equilibrium, not many correlated ones.
+
+The thresholds follow the data (:func:`slope_limits`): a channel's slope counts as a drift when it
+exceeds what its own sensor noise can fake over the window. White noise of sd ``σ`` gives the
+least-squares slope over ``W`` samples spaced ``dt`` the sd ``σ·sqrt(12 / (W (W² − 1))) / dt``
+(:func:`slope_sd`); the limit is ``significance`` times that, never below a floor. ``σ`` is
+estimated per channel from its second differences (:func:`noise_sd`), which a slow settling
+hardly moves. Noise-free data so get strict holds (a hold still drifting by 2e-3 K/s leaves the
+engine block tenths of a kelvin from its equilibrium), noisy data keep the holds their noise
+cannot tell from steady.
 """
 
 from __future__ import annotations
@@ -56,6 +65,49 @@ def rolling_slope(y: np.ndarray, window: int, dt: float) -> np.ndarray:
     Skk = W * (W * W - 1) / 12.0
     out[W - 1:] = (Sky - kbar * Sy) / Skk / dt
     return out
+
+
+def noise_sd(*ys: np.ndarray) -> float:
+    """Robust sd of the white noise on the records ``ys`` (each shape (n_i,), pooled):
+    ``median|Δ²y| / (0.6745·√6)``, the median over every record's second differences.
+
+    The second difference of white noise of sd ``σ`` has sd ``√6·σ``; a smooth settling adds
+    only its curvature, steps a few outliers the median ignores. 0 for noise-free smooth data
+    (to its curvature).
+    """
+    d2 = np.concatenate([np.diff(np.asarray(y, dtype=float), 2) for y in ys]) if ys else np.empty(0)
+    return float(np.median(np.abs(d2)) / (0.6745 * np.sqrt(6.0))) if d2.size else 0.0
+
+
+def slope_sd(sigma: float, window: int, dt: float) -> float:
+    """Sd of the least-squares slope of white noise of sd ``sigma`` over ``window`` samples spaced ``dt``, per s."""
+    W = float(window)
+    return float(sigma) * np.sqrt(12.0 / (W * (W * W - 1.0))) / float(dt)
+
+
+def slope_limits(frames, channels, window: int, dt: float, significance: float, floor: float) -> tuple[dict, dict]:
+    """Each channel's slope limit from its measured noise.
+
+    Parameters
+    ----------
+    frames : list of pandas.DataFrame
+        The cases searched (their noise is pooled per channel: median over the cases' samples).
+    channels : list of str
+    window : int
+        Samples of the slope window.
+    significance : float
+        ``k``: a slope above ``k`` slope sds is a drift.
+    floor : float
+        The smallest limit (its unit per s): below it a slope does not matter whatever the noise.
+
+    Returns
+    -------
+    limits, sigmas : dict of str to float
+        Channel -> ``max(k·slope_sd(σ̂), floor)`` and channel -> ``σ̂``.
+    """
+    sigmas = {c: noise_sd(*(f[c].to_numpy(dtype=float) for f in frames)) for c in channels}
+    limits = {c: max(significance * slope_sd(sigmas[c], window, dt), floor) for c in channels}
+    return limits, sigmas
 
 
 def steady_mask(frame, monitored: dict[str, float], held: list[str], window: int, dt: float) -> np.ndarray:
