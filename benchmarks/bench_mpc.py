@@ -88,7 +88,8 @@ class DoMPC(PredictiveController):
             def out(xx):
                 return m.h(xx, u, d, p)
 
-            rate = m.f(x, u, d, p)
+            def rate():
+                return m.f(x, u, d, p)
         else:
             lin = self.linear
             model.set_rhs("x", lin.x0 + lin.A @ (x - lin.x0) + lin.B @ (u - lin.u0) + lin.Bd @ (d - lin.d0) + lin.offset)
@@ -96,33 +97,34 @@ class DoMPC(PredictiveController):
             def out(xx):
                 return lin.y0 + lin.C @ (xx - lin.x0) + lin.D @ (u - lin.u0) + lin.Dd @ (d - lin.d0)
 
-            rate = lin_c.f0 + lin_c.A @ (x - lin_c.x0) + lin_c.B @ (u - lin_c.u0) + lin_c.Bd @ (d - lin_c.d0)
+            def rate():
+                return lin_c.f0 + lin_c.A @ (x - lin_c.x0) + lin_c.B @ (u - lin_c.u0) + lin_c.Bd @ (d - lin_c.d0)
         iy = {n: i for i, n in enumerate(m.output_names)}
         (name, w), = self.objective.track.items()
 
         def stage(y):
             return w * (y[iy[name]] - r) ** 2 + sum(e * y[iy[n]] for n, e in self.objective.energy.items())
 
+        model.setup()  # expressions of the variables built before it do not survive it
         tail = 0
         if self.terminal_s > 0:
             nx = m.nx
             phi = expm(np.block([[lin_c.A, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (self.dt_ + 0.5 * self.terminal_s))[:nx, nx:]
-            tail = last * self.terminal_s * stage(out(x + ca.DM(phi) @ rate))
-        model.setup()
+            tail = last * self.terminal_s * stage(out(x + ca.DM(phi) @ rate()))
         mpc = do_mpc.controller.MPC(model)
         mpc.settings.n_horizon = N
         mpc.settings.t_step = self.dt_
         mpc.settings.store_full_solution = False
         mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
         # do-mpc sums lterm over the horizon without the step (t_step = 1 s here, as ours integrates h·ℓ)
-        mpc.set_objective(lterm=self.dt_ * stage(out(x)) + tail, mterm=0 * x[0])
+        mpc.set_objective(lterm=self.dt_ * stage(out(x)) + tail, mterm=ca.SX(0))
         sig = self.signals_
         span = np.array([sig.u_upper[sig.inputs.index(n)] - sig.u_lower[sig.inputs.index(n)] for n in m.input_names])
         mpc.set_rterm(u=np.full(m.nu, float(self.move_weight)) / span**2)
         mpc.bounds["lower", "_u", "u"] = mode.u_lower
         mpc.bounds["upper", "_u", "u"] = mode.u_upper
         self.tvp = mpc.get_tvp_template()
-        self.preview_ = None
+        self.preview_ = (est.d_of(obs.d_preview, obs.y), obs.r_preview[:, self.r_index_[0]])  # do-mpc calls tvp_fun at set-up
 
         def tvp_fun(t_now):
             dd, rr = self.preview_
