@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tmscal.calibrate.calibration import Calibration, LoopCalibrationData
+from tmscal.calibrate.calibration import Calibration, LoopCalibrationData, find_calibration
 from tmscal.calibrate.design import design_loop_feedback
 from tmscal.calibrate.proof import LoopRun, ProofCase, build_cycle, run_matrix, start_state
 from tmscal.calibrate.recalibrate import EngineBlock, HeatRejectionFit, identify_heat_rejection
@@ -31,7 +31,7 @@ from tmscal.calibrate.setup import loop_setups
 from tmscal.calibrate.trim import state_guess
 from tmscal.data import store as data_store
 from tmscal.document import Document, LineFigure, Panel, Series, Table
-from tmscal.errors import ConfigError, NotFoundError
+from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model
 from tmscal.plants.registry import plant_model
 
@@ -50,26 +50,6 @@ class RecalibrationRun:
     fig14: dict = field(default_factory=dict)
     wall_s: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
-
-
-def find_calibration(baseline: str, out_root, store=None) -> Path:
-    """The old calibration: an engine's newest (engine store), a ``calibration.json``, a run
-    directory, or a recipe stem's latest run."""
-    from tmscal import engines
-
-    try:
-        if engines.locate(baseline, store) is not None:
-            return engines.latest(baseline, "calibration", store).file
-    except ConfigError:  # not an engine name at all: a path
-        pass
-    p = Path(baseline)
-    candidates = [p] if p.suffix == ".json" else [p / "artifacts" / "calibration.json", p / "calibration.json",
-                                                    Path(out_root) / baseline / "latest" / "artifacts" / "calibration.json"]
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise NotFoundError(f"baseline calibration {baseline!r}: none of {[str(c) for c in candidates]} exists "
-                        f"(run `tmscal calibrate` for the old engine first)")
 
 
 def _cases(recipe: CalibrateRecipe, ds, model: Model) -> list[dict]:
@@ -113,11 +93,12 @@ def recalibrate_run(recipe: CalibrateRecipe, ctx) -> RecalibrationRun:
     if recipe.svm.features != "heat_flow":
         raise ConfigError("recalibration needs the engine-independent feedforward: svm.features = 'heat_flow'")
     logs = rc.dataset or recipe.dataset
-    if not logs or not rc.baseline:
+    baseline = rc.baseline or rc.run
+    if not logs or not baseline:
         raise ConfigError("--engine new needs --dataset LOGS (the new engine's closed-loop logs) and --baseline OLD")
     wall = {}
     t0 = time.perf_counter()
-    old = Calibration.load(find_calibration(rc.baseline, ctx.out_root, ctx.store))
+    old = Calibration.load(find_calibration(baseline, ctx.out_root, ctx.store))
     old_model = old.design_model(out_root=ctx.out_root, store=ctx.store)
     ds = data_store.load(logs, ctx.store)
     a = recipe.analysis
@@ -258,6 +239,32 @@ def metrics(run: RecalibrationRun) -> dict:
     return out
 
 
+def warn_acceptance(run: RecalibrationRun, m: dict, ctx) -> None:
+    """What the recalibration did not achieve, as warnings: coefficients the logs do not
+    determine, or (with the truth known) identified beyond ``max_rel_error``, degrade the run
+    (the new calibration rests on them); an RMSE after recalibration beyond
+    ``max_rmse_over_nominal`` times the nominal engine's is said, not degrading (the loop holds)."""
+    rc = run.recipe.recalibration
+    rel_se = {k: abs(se / v) if v else math.inf for k, v, se in zip(run.fit.coefficients, run.fit.identified, run.fit.std_error)}
+    loose = {k: v for k, v in rel_se.items() if v > rc.max_rel_std_error}
+    if loose:
+        ctx.warn("recalibration_undetermined", "the logs do not determine " + ", ".join(
+            f"{k} (standard error {100 * v:.0f} % of its value)" for k, v in loose.items())
+            + f" (accepted: {100 * rc.max_rel_std_error:g} %): longer or richer logs (speeds, loads) are needed", degrades=True)
+    negative = [k for k, v in zip(run.fit.coefficients, run.fit.identified) if v < 0]
+    if negative:
+        ctx.warn("recalibration_negative", f"identified heat-rejection coefficients below zero: {', '.join(negative)}",
+                 degrades=True)
+    if "a_max_rel_error" in m and m["a_max_rel_error"] > rc.max_rel_error:
+        worst = max(m["a_rel_error"], key=lambda k: abs(m["a_rel_error"][k]))
+        ctx.warn("recalibration_inaccurate", f"identified coefficients off the true ones by up to "
+                 f"{100 * m['a_max_rel_error']:.0f} % ({worst}; accepted {100 * rc.max_rel_error:g} %)", degrades=True)
+    ratio = m.get("rmse_after_over_nominal")
+    if ratio is not None and ratio > rc.max_rmse_over_nominal:
+        ctx.warn("recalibration_rmse", f"closed-loop RMSE after recalibration {m['rmse_after']:.2f} K is {ratio:.2f} times "
+                 f"the nominal engine's {m['rmse_nominal']:.2f} K (accepted {rc.max_rmse_over_nominal:g})", degrades=False)
+
+
 def _heat_error(run: RecalibrationRun) -> dict:
     """Per loop, the largest relative error of the identified heat rejection over the recipe's speed and load ranges."""
     r = run.recipe
@@ -278,7 +285,7 @@ def document(run: RecalibrationRun, m: dict) -> Document:
     r = run.recipe
     f = run.fit
     doc = Document(f"{r.name}: recalibration for a new engine from {run.dataset['name']} (§VI)")
-    text = [f"Old calibration: {r.recalibration.baseline}; logs: {run.dataset['name']} ({f.duration_s:g} s, {f.n_samples} samples "
+    text = [f"Old calibration: {r.recalibration.baseline or r.recalibration.run}; logs: {run.dataset['name']} ({f.duration_s:g} s, {f.n_samples} samples "
             f"per outlet after the burn-in and the settling after speed changes). The feedforward maps are the old ones "
             "(functions of heat rejection and flow); their heat feature now uses the identified coefficients, and the feedback "
             "is redesigned on the model with them.",
@@ -335,8 +342,10 @@ def register(run: RecalibrationRun, m: dict, ctx) -> dict | None:
     from tmscal import engines
     from tmscal.models.artifacts import save_model
 
+    if not run.recipe.recalibration.store_engine:
+        return None
     ref = run.old.model.get("ref", {})
-    path = ref.get("artifact")
+    path = ref.get("artifact") or run.old.model.get("artifact")
     if not path:
         run.notes.append("the old design model is not an artifact (a plant's equations): the new engine is not registered")
         return None
@@ -344,7 +353,7 @@ def register(run: RecalibrationRun, m: dict, ctx) -> dict | None:
     kind, build = doc["payload"]["kind"], doc["payload"].get("build", {})
     name = run.new.engine
     source = {"command": "calibrate", "recalibration": True, "recipe": run.recipe.name, "dataset": run.dataset,
-              "baseline": run.recipe.recalibration.baseline}
+              "baseline": run.recipe.recalibration.baseline or run.recipe.recalibration.run}
     model_entry = engines.add(name, "model", lambda stem: save_model(stem.with_suffix(".json"), run.new_model, kind, build),
                               {"source": source, "heat_rejection": m["a_identified"]}, ctx.store)
     run.new.model = {**run.new.model, "ref": {**ref, "artifact": str(model_entry.file)}, "params": {}}
