@@ -15,6 +15,7 @@ dataset's), then runs each recipe through its own command, and writes
 from __future__ import annotations
 
 import json
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -30,8 +31,12 @@ from tmscal.paths import repo_root, shipped_datasets, shipped_recipes
 
 TIERS = ("default", "full", "skip")
 
-PARALLEL_COMMANDS = ("identify", "calibrate")
+PARALLEL_COMMANDS = ("identify", "calibrate", "validate", "assess-ocp")
 """Recipe commands that take ``--jobs``."""
+
+DEFAULT_JOBS = min(os.cpu_count() or 1, 4)
+"""Quickstart's worker processes unless ``--jobs`` says: the machine's cores, at most 4 (every
+run's results are the same whatever the number of workers)."""
 
 
 def _run_values(node) -> list[str]:
@@ -130,7 +135,8 @@ def _latest(out: Path, name: str) -> Path | None:
 def quickstart(
     out: Path = O.Out,
     quiet: bool = O.Quiet,
-    jobs: int = O.Jobs,
+    jobs: int = typer.Option(DEFAULT_JOBS, "--jobs", "-j", min=1,
+                             help="Parallel worker processes (default: the machine's cores, at most 4)."),
     full: bool = typer.Option(False, "--full", help="Also the thesis-scale recipes (quickstart = \"full\")."),
 ) -> int:
     """Run the shipped recipes on the shipped datasets; write <out>/quickstart/index.html."""
