@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tmscal.closedloop import Cycle, run_closed_loop
-from tmscal.control.base import LoopSignals, Observation
+from tmscal.control.base import LoopSignals
 from tmscal.control.estimate import StateEstimator
 from tmscal.control.mpc import MPC
 from tmscal.control.objective import Objective

@@ -42,7 +42,6 @@ executor (``--jobs``): :func:`run_job` builds everything from the recipe in the 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Union
 

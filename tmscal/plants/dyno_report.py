@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 
 from tmscal.data.dataset import Dataset
 from tmscal.document import Document, LineFigure, Panel, Series, Table
