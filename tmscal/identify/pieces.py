@@ -53,6 +53,9 @@ class Piece:
     d : ndarray, shape (n, n_d)
     y_raw, y : ndarray, shape (n, n_y)
         Measured and filtered algebraic outputs.
+    u_lead : ndarray, shape (m, n_u), optional
+        The logged inputs of the same case before the piece (a time split's later parts): what
+        a state made of the inputs alone, such as a filtered copy, has seen by the piece's start.
     """
 
     name: str
@@ -67,6 +70,7 @@ class Piece:
     y: np.ndarray = field(default=None)
     u_cmd: np.ndarray = field(default=None)
     t_start: float = 0.0  # s from the case's start to the piece's first sample (the recording's own time axis)
+    u_lead: np.ndarray = field(default=None)
 
     @property
     def n(self) -> int:
@@ -107,8 +111,9 @@ def resolve_roles(ds: Dataset, overrides) -> Roles:
     return roles
 
 
-def _piece(ds: Dataset, roles: Roles, sl: slice, name: str, attrs: dict) -> Piece:
-    """Rows ``sl`` of the dataset's table as a piece (time from the piece's start)."""
+def _piece(ds: Dataset, roles: Roles, sl: slice, name: str, attrs: dict, lead: slice | None = None) -> Piece:
+    """Rows ``sl`` of the dataset's table as a piece (time from the piece's start); rows
+    ``lead`` its inputs' lead-in (:attr:`Piece.u_lead`)."""
     block = ds.table.iloc[sl]
     arrays = []
     for names in (roles.states, roles.inputs, roles.disturbances, roles.outputs):
@@ -119,14 +124,17 @@ def _piece(ds: Dataset, roles: Roles, sl: slice, name: str, attrs: dict) -> Piec
             raise DataError(f"dataset {ds.name!r}, case {name!r}: channel {names[c]!r} is not finite at row {r}")
         arrays.append(a)
     t = block["t"].to_numpy(dtype=float)
-    return Piece(name, dict(attrs), t - t[0], *arrays, t_start=float(t[0]))
+    u_lead = ds.table.iloc[lead][roles.inputs].to_numpy(dtype=float) if lead is not None and roles.inputs else None
+    if u_lead is not None and not np.isfinite(u_lead).all():
+        u_lead = None  # a gap before the piece: the copies start at rest instead
+    return Piece(name, dict(attrs), t - t[0], *arrays, t_start=float(t[0]), u_lead=u_lead)
 
 
 def copy_raw(pieces: list[Piece]) -> list[Piece]:
     """New pieces over the same raw arrays, without the filtered states, derivatives and lags
     (a second fit of the same data with other settings)."""
-    return [Piece(p.name, dict(p.attrs), p.t, p.x_raw, p.u if p.u_cmd is None else p.u_cmd, p.d, p.y_raw, t_start=p.t_start)
-            for p in pieces]
+    return [Piece(p.name, dict(p.attrs), p.t, p.x_raw, p.u if p.u_cmd is None else p.u_cmd, p.d, p.y_raw, t_start=p.t_start,
+                  u_lead=p.u_lead) for p in pieces]
 
 
 def check_uniform(ds: Dataset) -> None:
@@ -172,7 +180,7 @@ def cut(ds: Dataset, roles: Roles, split, seed: int) -> dict[str, list[Piece]]:
     for a, cid, sl in zip(attrs, case_ids, slices):
         for s, part in split_time(sl.stop - sl.start, split.fractions).items():
             sub = slice(sl.start + part.start, sl.start + part.stop)
-            pieces[s].append(_piece(ds, roles, sub, f"{_label(a, cid)}:{s}", a))
+            pieces[s].append(_piece(ds, roles, sub, f"{_label(a, cid)}:{s}", a, lead=slice(sl.start, sub.start)))
     return pieces
 
 

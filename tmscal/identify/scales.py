@@ -165,3 +165,12 @@ def n_segments(sc: Scales, L: int, n_x: int, n_theta: int) -> int:
 def lag_grid(sc: Scales) -> list[float]:
     hi = max(2 * sc.tau_slow, 2 * sc.dt)
     return [0.0] + [float(f"{v:.4g}") for v in np.geomspace(sc.dt, hi, 8)]
+
+
+def filter_bank(sc: Scales) -> list[float]:
+    """Time constants of the filtered input copies: three, geometric from τ_slow/8 to 2 τ_slow
+    (the memory around the dominant mode that the measured states alone cannot hold), each within
+    [2 dt, half the longest piece]."""
+    hi = max(min(2 * sc.tau_slow, (sc.n_max - 1) * sc.dt / 2), 2 * sc.dt)
+    lo = min(max(sc.tau_slow / 8, 2 * sc.dt), hi)
+    return sorted({float(f"{v:.4g}") for v in np.geomspace(lo, hi, 3)})

@@ -379,29 +379,40 @@ class SindyModel(SignalNames):
         :attr:`theta_names`), so ``f`` can be differentiated with respect to them; otherwise
         they are constants and ``p`` is empty. The equations read the inputs as fitted: the
         actuator positions when the fit lagged the commands (``meta["input_lags_s"]``). With
-        ``commands=True`` the inputs are the commands instead, and each lagged input's actuator
-        ``τ·ż = u − z`` is a state ``<input>_act`` after the others (start it at the first command).
+        ``commands=True`` the inputs are the commands instead: each filtered copy of an input
+        (``meta["input_filters"]``: copy -> (input, τ), :mod:`~tmscal.identify.sindy.input_filters`)
+        is a state of its own name, and each lagged input's actuator ``τ·ż = u − z`` a state
+        ``<input>_act``, after the model's (start both at the first command).
         """
         lags = {k: float(v) for k, v in self.meta.get("input_lags_s", {}).items() if v > 0} if commands else {}
+        filters = {k: (str(v[0]), float(v[1])) for k, v in self.meta.get("input_filters", {}).items()} if commands else {}
         nx = len(self.states)
+        names = [s.name for s in self.inputs]
+        real = [k for k, n in enumerate(names) if n not in filters]
+        copies = [k for k, n in enumerate(names) if n in filters]
         lagged = [k for k, s in enumerate(self.inputs) if s.name in lags]
-        x = ca.SX.sym("x", nx + len(lagged))
-        u = ca.SX.sym("u", len(self.inputs))
+        x = ca.SX.sym("x", nx + len(copies) + len(lagged))
+        u = ca.SX.sym("u", len(real))
         d = ca.SX.sym("d", len(self.disturbances))
         p = ca.SX.sym("p", int(self.active.sum()) if parametric else 0)
-        act = {k: x[nx + i] for i, k in enumerate(lagged)}
-        seen = ca.vertcat(*[act.get(k, u[k]) for k in range(len(self.inputs))]) if self.inputs else u
+        # what each of the fitted inputs is: a command, or a filtered copy of one (a state)
+        cmd = {k: u[i] for i, k in enumerate(real)} | {k: x[nx + i] for i, k in enumerate(copies)}
+        act = {k: x[nx + len(copies) + i] for i, k in enumerate(lagged)}
+        seen = ca.vertcat(*[act.get(k, cmd[k]) for k in range(len(self.inputs))]) if self.inputs else u
         xdot, y = self._expressions(x[:nx], seen, d, p if parametric else None)
-        xdot = ca.vertcat(xdot, *[(u[k] - act[k]) / lags[self.inputs[k].name] for k in lagged])
-        actuators = tuple(Signal(f"{self.inputs[k].name}_act", self.inputs[k].unit, self.inputs[k].lower, self.inputs[k].upper)
-                          for k in lagged)
+        xdot = ca.vertcat(xdot, *[(cmd[names.index(filters[names[k]][0])] - cmd[k]) / filters[names[k]][1] for k in copies],
+                          *[(cmd[k] - act[k]) / lags[self.inputs[k].name] for k in lagged])
+        states = tuple(Signal(self.inputs[k].name, self.inputs[k].unit, self.inputs[k].lower, self.inputs[k].upper)
+                       for k in copies)
+        states += tuple(Signal(f"{self.inputs[k].name}_act", self.inputs[k].unit, self.inputs[k].lower, self.inputs[k].upper)
+                        for k in lagged)
         params = tuple(Signal(n) for n in self.theta_names) if parametric else ()
         return Model.from_expressions(
             name, x=x, u=u, d=d, p=p, xdot=xdot, y=ca.vertcat(x[:nx], y),
-            states=self.states + actuators, inputs=self.inputs, disturbances=self.disturbances,
+            states=self.states + states, inputs=tuple(self.inputs[k] for k in real), disturbances=self.disturbances,
             outputs=self.states + self.outputs, params=params, p_value=self.theta if parametric else [],
             meta={"kind": MODEL_KIND, "integrator": "rk4", "n_active": self.n_active, "parametric": parametric,
-                  "input_lags_s": lags},
+                  "input_lags_s": lags, "input_filters": {k: list(v) for k, v in filters.items()}},
         )
 
     # text ------------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ from tmscal.identify.estimate import Case
 from tmscal.identify.pieces import Piece, preprocess
 from tmscal.identify.runner import Data, Identified, IdentifyWarning
 from tmscal.identify.sindy import structure as S
+from tmscal.identify.sindy.input_filters import apply_filters, filter_plan, filtered_roles
 from tmscal.identify.sindy.input_lags import apply_lags, choose_lags
 from tmscal.identify.sindy.model import SindyModel
 from tmscal.identify.sindy.recipe import SindyRecipe
@@ -581,6 +582,15 @@ def resolve_auto(recipe: SindyRecipe, sc: SC.Scales, roles, units) -> tuple[Sind
         done["input_lags.grid_s"] = lag["grid_s"]
     if lag:
         updates["input_lags"] = recipe.input_lags.model_copy(update=lag)
+    filt = {}
+    if recipe.input_filters.channels == "all":
+        filt["channels"] = list(roles.inputs)
+        done["input_filters.channels"] = filt["channels"]
+    if recipe.input_filters.tau_s == "auto":
+        filt["tau_s"] = SC.filter_bank(sc)
+        done["input_filters.tau_s"] = filt["tau_s"]
+    if filt:
+        updates["input_filters"] = recipe.input_filters.model_copy(update=filt)
     fams = recipe.library.families
     if any(f.get("kind") == "physics" for f in fams):
         derived = physics_families(roles, units)
@@ -603,8 +613,17 @@ def fit_select(recipe: SindyRecipe, data: Data, executor: Executor, progress) ->
     t0 = time.perf_counter()
     stage_s, warnings = {}, []
     roles, units, sc = data.roles, data.units, data.scales
+    given = recipe
     recipe, auto = resolve_auto(recipe, sc, roles, units)
     pieces = data.pieces()
+    plan = _plan(recipe, roles)
+    if plan:
+        # the copies hold the slow memory: the other settings follow the time constants left to the states
+        for s in ("train", "validation", "test"):
+            apply_filters(pieces[s], roles.inputs, plan)
+        sc = SC.data_scales(pieces["train"])
+        recipe, again = resolve_auto(given.model_copy(update={"input_filters": recipe.input_filters}), sc, roles, units)
+        auto = {**auto, **again, "time constants with the input copies (s)": [float(f"{v:.4g}") for v in sc.tau]}
     with of(progress).task("filter and derivatives", total=3) as advance:
         for s in ("train", "validation", "test"):
             preprocess(pieces[s], roles, recipe.filter, recipe.derivatives)
@@ -612,6 +631,9 @@ def fit_select(recipe: SindyRecipe, data: Data, executor: Executor, progress) ->
     stage_s["preprocess"] = time.perf_counter() - t0
     relations, corr, reduction = _structure(recipe, roles, pieces)
     judge = data.judge(recipe.evaluate.initial_state)
+    if plan:
+        roles = filtered_roles(roles, plan)
+        units = {**units, **{n: units[c] for n, (c, _) in plan.items()}}
     setup = _setup(recipe, units, roles, pieces["train"], relations, judge.bounds)
     lags, lag_history = {}, []
     if recipe.input_lags.channels or recipe.input_lags.fixed:
@@ -654,6 +676,11 @@ def lam_text(lam) -> str:
     return lam if isinstance(lam, str) else f"{lam:g}"
 
 
+def _plan(recipe: SindyRecipe, roles) -> dict:
+    """The filtered input copies of a resolved recipe (copy -> (input, τ))."""
+    return filter_plan(roles.inputs, recipe.input_filters.channels, recipe.input_filters.tau_s)
+
+
 class SindyKind:
     """The SINDy identify kind (see :class:`tmscal.identify.runner.IdentifyKind`)."""
 
@@ -668,8 +695,10 @@ class SindyKind:
         t0 = time.perf_counter()
         final, refit_info, warnings = refit(cand, executor, progress)
         stage_s["refit"] = time.perf_counter() - t0
+        filters = {n: list(v) for n, v in _plan(cand.recipe, cand.data.roles).items()}
         for m in (*final.values(), *cand.selected.models.values()):
             m.meta["input_lags_s"] = cand.input_lags
+            m.meta["input_filters"] = filters
         t1 = time.perf_counter()
         sets = {"validation": cand.selected.validation}
         for s in ("test", "train"):
@@ -685,8 +714,9 @@ class SindyKind:
 
     def prepare(self, res: SindyResult, pieces: list) -> None:
         preprocess(pieces, res.roles, res.recipe.filter, res.recipe.derivatives)
+        apply_filters(pieces, res.roles.inputs, _plan(res.recipe, res.roles))
         if res.input_lags:
-            apply_lags(pieces, res.roles.inputs, res.input_lags)
+            apply_lags(pieces, res.setup.roles.inputs, res.input_lags)
 
     def headline(self, res: SindyResult) -> dict:
         sel = res.selected

@@ -17,6 +17,8 @@ Sections (all optional except what the dataset cannot supply)::
     [optimizer]       "stlsq" with a λ sweep (thresholds), or "lasso"
     [split]           by "case" (stratified 60/20/20) or "time" (leading part to fit)
     [refine]          simulation-error refinement on training segments
+    [input_lags]      first-order actuator lags of the inputs, chosen on validation
+    [input_filters]   first-order filtered copies of the inputs as extra inputs (a memory)
     [stability]       contraction constraints on the state equations (opt-in)
     [models]          "global", "per_configuration" or both (chosen on validation)
     [structure]       fixed linear relations among outputs, correlation, state reduction
@@ -25,7 +27,7 @@ Sections (all optional except what the dataset cannot supply)::
     [evaluate]        other datasets to free-run the final model on, and where free runs start
 
 Settings that are times or sample counts (filter.window, derivatives.options.window_length,
-refine.segment_s and n_segments, input_lags.grid_s) may be ``"auto"``: read from the data's
+refine.segment_s and n_segments, input_lags.grid_s, input_filters.tau_s) may be ``"auto"``: read from the data's
 scales (:mod:`tmscal.identify.scales`).
 
 Thresholds: with ``normalize_columns`` (default) each library column is divided by its norm
@@ -216,6 +218,29 @@ class StructureSpec(Section):
     reduce_threshold: float = Field(default=0.98, gt=0, le=1)
 
 
+class InputFiltersSpec(Section):
+    channels: list[str] | Literal["all"] = Field(
+        default_factory=list,
+        description="inputs whose first-order filtered copies tau*z' = u - z join the inputs (the input itself "
+                    "stays): a memory of the inputs the measured states cannot hold (a wall's conduction, a "
+                    "thermal mass nobody logged); \"all\": every input",
+    )
+    tau_s: list[float] | AUTO = Field(
+        default_factory=list,
+        description="the copies' time constants (s), one copy of each channel per value; \"auto\": three from "
+                    "an eighth of the slowest time constant to twice it (at most half the longest piece)",
+    )
+
+    @field_validator("tau_s")
+    @classmethod
+    def _taus(cls, v):
+        if v == "auto":
+            return v
+        if any(not (np.isfinite(t) and t > 0) for t in v):
+            raise ValueError("input_filters.tau_s must be a list of time constants > 0 (s), or \"auto\"")
+        return sorted(set(float(t) for t in v))
+
+
 class SindyRecipe(IdentifyRecipe):
     scaling: ScalingSpec = Field(default_factory=ScalingSpec)
     library: LibrarySpec = Field(default_factory=LibrarySpec)
@@ -223,6 +248,7 @@ class SindyRecipe(IdentifyRecipe):
     optimizer: OptimizerSpec = Field(default_factory=OptimizerSpec)
     refine: RefineSpec = Field(default_factory=RefineSpec)
     input_lags: InputLagsSpec = Field(default_factory=InputLagsSpec)
+    input_filters: InputFiltersSpec = Field(default_factory=InputFiltersSpec)
     stability: StabilitySpec = Field(default_factory=StabilitySpec)
     models: ModelsSpec = Field(default_factory=ModelsSpec)
     structure: StructureSpec = Field(default_factory=StructureSpec)
