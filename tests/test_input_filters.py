@@ -84,9 +84,11 @@ def test_plan_and_auto_time_constants():
     with pytest.raises(ConfigError, match=r"input_filters.channels \['c'\] are not inputs"):
         filter_plan(["a"], ["c"], [1.0])
     sc = SC.Scales(10.0, 1000, 1000, 1000)
-    sc.tau_slow = 800.0
-    assert SC.filter_bank(sc) == [100.0, 400.0, 1600.0]
-    sc.tau_slow = 1e5  # bounded by half the longest piece
-    assert SC.filter_bank(sc)[-1] == pytest.approx(4995.0)
+    sc.tau_slow = 40.0  # an eighth to twice the slowest time constant
+    assert SC.filter_bank(sc) == [20.0, 40.0, 80.0]
+    sc.tau_slow = 800.0  # at most a tenth of the shortest piece (9990 s)
+    assert SC.filter_bank(sc) == [100.0, 316.1, 999.0]
+    sc.tau_slow = 1e5  # all of them
+    assert SC.filter_bank(sc) == [999.0]
     with pytest.raises(Exception, match="input_filters.tau_s must be"):
         SindyRecipe.model_validate({**SPEC, "input_filters": {"channels": ["u"], "tau_s": [0.0]}})

@@ -169,8 +169,10 @@ def lag_grid(sc: Scales) -> list[float]:
 
 def filter_bank(sc: Scales) -> list[float]:
     """Time constants of the filtered input copies: three, geometric from τ_slow/8 to 2 τ_slow
-    (the memory around the dominant mode that the measured states alone cannot hold), each within
-    [2 dt, half the longest piece]."""
-    hi = max(min(2 * sc.tau_slow, (sc.n_max - 1) * sc.dt / 2), 2 * sc.dt)
+    (the memory around the dominant mode that the measured states alone cannot hold), at most a
+    tenth of the shortest piece (a slower copy barely settles within a piece: its weight would
+    fit whatever slow drift the training data happens to hold, and not extrapolate) and at
+    least two steps."""
+    hi = max(min(2 * sc.tau_slow, (sc.n_min - 1) * sc.dt / 10), 2 * sc.dt)
     lo = min(max(sc.tau_slow / 8, 2 * sc.dt), hi)
     return sorted({float(f"{v:.4g}") for v in np.geomspace(lo, hi, 3)})
