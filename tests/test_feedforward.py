@@ -99,3 +99,34 @@ def test_lookup_table_cells_and_stored_values():
     t = LookupTable(ranges, 3, np.array([0.0, 2.0, 4.5] * 27), np.zeros(81), (0.0, 4.5))
     # dimension 3 (W_cw) varies fastest: cells 0, 1, 2 at W_cw in [0, 2/3), [2/3, 4/3), [4/3, 2]; beyond clamps
     np.testing.assert_array_equal(t.classes([[100, 10, 11, 0.1], [100, 10, 11, 1.0], [100, 10, 11, 5.0]]), [0, 2, 1])
+
+
+def _condition(F, best, side=""):
+    from tmscal.calibrate.fitness import ConditionFitness
+
+    F = np.asarray(F, dtype=float)
+    nan = np.full(len(F), np.nan)
+    return ConditionFitness(np.zeros(4), 90.0, np.linspace(0, 4.5, len(F)), nan, np.isfinite(F), nan, nan, nan, nan,
+                            nan, nan, F, best, side)
+
+
+def test_tolerant_classes_and_validation_on_hand_cases():
+    from tmscal.calibrate.design import tolerant_classes, validate_map
+    from tmscal.calibrate.fitness import FitnessGrid
+
+    # optimum S2 (level 2, F = 1.0); S0 at 0.995 is within 1 %, S1 at 0.9 is not
+    a = _condition([0.995, 0.99, 1.0, 0.95, 0.9], 2)
+    assert tolerant_classes(a, 0.01).tolist() == [True, False, True]
+    assert tolerant_classes(a, 0.0).tolist() == [False, False, True]
+    # optimum S1 by far; no other class close
+    b = _condition([0.2, 0.5, 0.6, 0.8, 1.0], 4)
+    assert tolerant_classes(b, 0.01).tolist() == [False, True, False]
+    # no feasible candidate, setpoint above reach: only S1 (saturated heat) admitted
+    c = _condition([np.nan] * 5, -1, "above")
+    assert tolerant_classes(c, 0.5).tolist() == [False, True, False]
+    grid = FitnessGrid(np.zeros((3, 4)), np.full(3, 90.0), [a, b, c])
+    v = validate_map(lambda C, S: np.array([0, 2, 1]), grid, tolerance=0.01)  # a: S0 (near-tie), b: wrong, c: right
+    assert v.accuracy == pytest.approx(1 / 3)
+    assert v.accuracy_within_tolerance == pytest.approx(2 / 3)
+    assert v.label_ambiguous == pytest.approx(1 / 3)
+    assert v.confusion == [[0, 0, 0], [0, 1, 1], [1, 0, 0]]

@@ -31,11 +31,39 @@ class Validation:
     shares_predicted: dict[str, float]
     fitness_loss_mean: float
     fitness_loss_p95: float
+    tolerance: float = 0.0
+    accuracy_within_tolerance: float = math.nan
+    label_ambiguous: float = math.nan
 
     def to_dict(self) -> dict:
         return {"accuracy": self.accuracy, "n": self.n, "confusion": self.confusion, "shares_optimal": self.shares_optimal,
                 "shares_predicted": self.shares_predicted, "fitness_loss_mean": _num(self.fitness_loss_mean),
-                "fitness_loss_p95": _num(self.fitness_loss_p95)}
+                "fitness_loss_p95": _num(self.fitness_loss_p95), "tolerance": self.tolerance,
+                "accuracy_within_tolerance": _num(self.accuracy_within_tolerance),
+                "label_ambiguous": _num(self.label_ambiguous)}
+
+
+def class_best_fitness(result) -> np.ndarray:
+    """The best fitness each class offers at one condition, shape (3,): S0 the lowest slow level,
+    S1 the highest, S2 the best level between (NaN where the class has no feasible candidate)."""
+    F = np.where(result.feasible, result.F, np.nan)
+    inner = F[1:-1]
+    between = np.nanmax(inner) if np.any(np.isfinite(inner)) else math.nan
+    return np.array([F[0], F[-1], between], dtype=float)
+
+
+def tolerant_classes(result, tolerance: float) -> np.ndarray:
+    """Which classes (S0, S1, S2) are within ``tolerance`` of the optimum at one condition, shape (3,)
+    of bool: those whose best candidate has ``F >= (1 - tolerance) F(optimal)``. A condition with
+    no feasible candidate admits only its saturated class."""
+    ok = np.zeros(3, dtype=bool)
+    if result.best < 0:
+        ok[result.optimal_class] = True
+        return ok
+    best = class_best_fitness(result)
+    ok[:] = np.isfinite(best) & (best >= (1.0 - tolerance) * result.F[result.best])
+    ok[result.optimal_class] = True
+    return ok
 
 
 @dataclass
@@ -44,6 +72,7 @@ class TableResult:
     stored_values: int
     accuracy: float
     table: LookupTable
+    accuracy_within_tolerance: float = math.nan
 
 
 @dataclass
@@ -71,12 +100,19 @@ class LoopCalibration:
         return self.setup.name
 
 
-def validate_map(classes_of, grid: FitnessGrid, slow_of=None) -> Validation:
+def validate_map(classes_of, grid: FitnessGrid, slow_of=None, tolerance: float = 0.0) -> Validation:
     """Accuracy of a map (``classes_of(conditions, setpoints) -> classes``) on a fitness grid, and the
     fitness it gives up: ``1 - F(setting) / F(optimal)``, with ``F(setting)`` interpolated between
-    the grid levels at the map's slow input (``slow_of``) where it is feasible."""
+    the grid levels at the map's slow input (``slow_of``) where it is feasible.
+
+    Beside the raw accuracy (the paper's: same class as the optimum), ``accuracy_within_tolerance``
+    also counts a class whose best candidate is within ``tolerance`` of the optimal fitness
+    (:func:`tolerant_classes`), and ``label_ambiguous`` is the share of conditions where some other
+    class is that close: there the optimal class is decided by fitness differences below the
+    tolerance, which no map of the condition can be expected to resolve."""
     pred = np.asarray(classes_of(grid.conditions, grid.setpoints), dtype=int)
     true = grid.classes
+    tol_ok = np.array([tolerant_classes(r, tolerance) for r in grid.results], dtype=bool).reshape(len(true), 3)
     conf = np.zeros((3, 3), dtype=int)
     for a, b in zip(true, pred):
         conf[a, b] += 1
@@ -99,6 +135,9 @@ def validate_map(classes_of, grid: FitnessGrid, slow_of=None) -> Validation:
         shares_optimal=shares(true), shares_predicted=shares(pred),
         fitness_loss_mean=float(np.mean(losses)) if losses else math.nan,
         fitness_loss_p95=float(np.percentile(losses, 95)) if losses else math.nan,
+        tolerance=float(tolerance),
+        accuracy_within_tolerance=float(np.mean(tol_ok[np.arange(n), pred])) if n else math.nan,
+        label_ambiguous=float(np.mean(tol_ok.sum(axis=1) > 1)) if n else math.nan,
     )
 
 
@@ -206,22 +245,22 @@ def calibrate_loop(setup: LoopSetup, recipe: CalibrateRecipe, executor=None, pro
     def svm_heater(C, S):
         return ff.heater(setup.feature_matrix(C, S))
 
-    validation = validate_map(svm_classes, val, svm_heater)
+    validation = validate_map(svm_classes, val, svm_heater, s.fitness_tolerance)
     table_results, nominal, svm_nominal = [], None, None
     if tables and recipe.tables.cells:
         t0 = time.perf_counter()
         tcond, tsp = sample_conditions(recipe, lp, recipe.tables.n_validate, recipe.tables.seed_validate, setpoint=lp.setpoint)
         nominal = fitness_grid(setup.problem, tcond, tsp, executor, progress, chunk,
                                f"{lp.name}: fitness of {len(tcond)} validation conditions at {lp.setpoint:g}")
-        svm_nominal = validate_map(svm_classes, nominal, svm_heater)
+        svm_nominal = validate_map(svm_classes, nominal, svm_heater, s.fitness_tolerance)
         ranges = np.array([recipe.conditions.ranges[r] for r in ("speed", "load", "water_temperature", "water_flow")])
         for n in recipe.tables.cells:
             centres = LookupTable.centres(ranges, n)
             g = fitness_grid(setup.problem, centres, lp.setpoint, executor, progress, chunk,
                              f"{lp.name}: fitness at the {n}^4 table's cell centres")
             table = LookupTable(ranges, n, g.optimal_slow, g.optimal_fast, tuple(lp.heater_limits))
-            v = validate_map(lambda C, S, t=table: t.classes(C), nominal)
-            table_results.append(TableResult(n, table.stored_values(), v.accuracy, table))
+            v = validate_map(lambda C, S, t=table: t.classes(C), nominal, tolerance=s.fitness_tolerance)
+            table_results.append(TableResult(n, table.stored_values(), v.accuracy, table, v.accuracy_within_tolerance))
         wall["tables_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     design, pi, point, bpoint = design_loop_feedback(setup, recipe, ff)

@@ -92,6 +92,10 @@ class SVMRecipe(Section):
     sigma: list[float] = Field(default_factory=lambda: [1.5, 2.0, 3.0, 5.0])
     folds: int = Field(default=5, ge=2)
     max_stored_values: int = Field(default=204, ge=10)
+    fitness_tolerance: float = Field(
+        default=0.01, ge=0.0, lt=1.0,
+        description="validation also reports the accuracy counting a class whose best candidate is within this share of "
+                    "the optimal fitness, and the share of conditions where another class is that close (ambiguous labels)")
 
 
 class TablesRecipe(Section):

@@ -40,6 +40,9 @@ def metrics(run) -> dict:
         loops[cal.name] = {
             "svm_accuracy": _n(v.accuracy),
             "svm_accuracy_nominal_setpoint": _n(cal.svm_nominal.accuracy) if cal.svm_nominal else None,
+            "svm_fitness_tolerance": v.tolerance,
+            "svm_accuracy_within_tolerance": _n(v.accuracy_within_tolerance),
+            "label_ambiguous_validation": _n(v.label_ambiguous),
             "svm_stored_values": sv["total"],
             "svm_stored_values_by_part": sv,
             "svm_n_support": cal.feedforward.classifier.n_support_,
@@ -52,7 +55,8 @@ def metrics(run) -> dict:
             "fitness_loss_mean": _n(v.fitness_loss_mean), "fitness_loss_p95": _n(v.fitness_loss_p95),
             "n_infeasible_train": cal.train.n_infeasible, "n_infeasible_validation": cal.validate.n_infeasible,
             "n_trim_failed": cal.train.n_trim_failed + cal.validate.n_trim_failed,
-            "tables": {str(t.n): {"accuracy": _n(t.accuracy), "stored_values": t.stored_values} for t in cal.tables},
+            "tables": {str(t.n): {"accuracy": _n(t.accuracy), "accuracy_within_tolerance": _n(t.accuracy_within_tolerance),
+                                  "stored_values": t.stored_values} for t in cal.tables},
             "pilag": {**fb.fits[0].controller.to_dict(), "fit_max_db_error": fb.fits[0].max_db_error,
                       "fit_max_deg_error": fb.fits[0].max_deg_error, "band_rad_s": list(fb.fits[0].band)},
             "margins": {"ours": ours, "python_control": fb.margins_control},
@@ -68,6 +72,8 @@ def metrics(run) -> dict:
     out = {
         "svm_accuracy": min((loops[c.name]["svm_accuracy"] for c in run.loops), default=None),
         "svm_stored_values": max((loops[c.name]["svm_stored_values"] for c in run.loops), default=None),
+        "svm_accuracy_within_tolerance": min((loops[c.name]["svm_accuracy_within_tolerance"] for c in run.loops
+                                              if loops[c.name]["svm_accuracy_within_tolerance"] is not None), default=None),
         "tables": {**{str(t.n): {"accuracy": _n(t.accuracy), "stored_values": t.stored_values} for t in table_cal.tables},
                    **({"svm": {"accuracy": _n(table_cal.svm_nominal.accuracy),
                                "stored_values": table_cal.feedforward.stored_values()["total"]}} if table_cal.svm_nominal else {})},
@@ -123,7 +129,8 @@ def _headline(doc, run, m):
     rows = []
     for cal in run.loops:
         lm = m["loops"][cal.name]
-        rows.append([cal.name, lm["svm_accuracy"], lm["svm_stored_values"], lm["fitness_loss_mean"],
+        rows.append([cal.name, lm["svm_accuracy"], lm["svm_accuracy_within_tolerance"], lm["label_ambiguous_validation"],
+                     lm["svm_stored_values"], lm["fitness_loss_mean"],
                      lm["pilag"]["fit_max_db_error"], lm["pilag"]["fit_max_deg_error"],
                      lm["margins"]["ours"]["pilag"]["phase_deg"], lm["margins"]["ours"]["pilag"]["gain_db"]])
     if m.get("median_rmse_ratio") is not None:
@@ -131,11 +138,15 @@ def _headline(doc, run, m):
                     f"loop-conditions and is no worse in time outside ±{r.proof.band:g} K on {m['n_new_not_worse_outside']}; "
                     f"median RMSE ratio baseline / new = {m['median_rmse_ratio']:.2f}.")
     s = doc.section("Headline", *text)
-    s.tables.append(Table("Per loop", ["loop", "SVM accuracy", "stored values", "mean fitness lost", "PI+lag fit max dB",
+    tol = run.recipe.svm.fitness_tolerance
+    s.tables.append(Table("Per loop", ["loop", "SVM accuracy", f"within {tol:.0%} of best F", "ambiguous labels",
+                                       "stored values", "mean fitness lost", "PI+lag fit max dB",
                                        "max deg", "phase margin [deg]", "gain margin [dB]"], rows,
                           note="Accuracy: share of validation conditions whose computed setting is in the optimal class "
-                               "(S0 heater off, S1 on, S2 between). Fitness lost: 1 − F(computed)/F(optimal), mean over "
-                               "feasible validation conditions."))
+                               "(S0 heater off, S1 on, S2 between); within tolerance: also counting a class whose best "
+                               f"candidate has F within {tol:.0%} of the optimum; ambiguous labels: share of validation "
+                               "conditions where another class is that close (no map can be expected to get those right). "
+                               "Fitness lost: 1 − F(computed)/F(optimal), mean over feasible validation conditions."))
     if m["tables"]:
         s.tables.append(Table("Table III: SVM against lookup tables at the nominal setpoint",
                               ["method", "stored values", "accuracy"],
