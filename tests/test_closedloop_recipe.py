@@ -154,3 +154,26 @@ def test_a_cost_on_an_output_the_model_lacks_is_an_error_naming_it(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text(RECIPE.replace("track = { T = 1.0 }", "track = { T = 1.0 }\nenergy = { P_pump = 1.0 }"))
     assert main(["validate", str(p), "--out", str(tmp_path), "--quiet"]) == 2
+
+
+@pytest.mark.parametrize("stem", ["bev-nmpc", "bev-nmpc-quick"])
+def test_the_shipped_bev_nmpc_recipes_price_the_chiller_as_the_plant_does(stem):
+    """The priced chiller power of ``[model.derived]`` is the plant's law on the coolant-side heat,
+    and never negative: the chiller cannot make electricity. (Unclamped, the NMPC's tail once
+    extrapolated a coolant warmer after the chiller than before it and priced it at −105 kW.)"""
+    import casadi as ca
+    import tomllib
+    from pathlib import Path
+
+    from tmscal.models.derived import formula
+    from tmscal.plants.bev import chiller_cop
+
+    table = tomllib.loads((Path(__file__).parents[1] / "recipes" / f"{stem}.toml").read_text())["model"]["derived"]
+    names = {n: ca.SX.sym(n) for n in ("m_8", "T_2", "T_3", "T_amb")}
+    q = formula(table["Q_chil"]["expr"], names, stem)
+    pel = formula(table["Pel_chil"]["expr"], {**names, "Q_chil": q}, stem)
+    f = ca.Function("pel", list(names.values()), [pel])
+    for T_amb in (35.0, -15.0):
+        cop = chiller_cop(-12.0 + 0.5 * T_amb, T_amb)
+        assert float(f(10.0, 30.0, 20.0, T_amb)) == pytest.approx(0.0588 * 10.0 * 10.0 / cop, rel=1e-9)
+        assert float(f(10.0, 20.0, 30.0, T_amb)) == 0.0
