@@ -159,7 +159,7 @@ def test_a_cost_on_an_output_the_model_lacks_is_an_error_naming_it(tmp_path):
 @pytest.mark.parametrize("stem", ["bev-nmpc", "bev-nmpc-quick"])
 def test_the_shipped_bev_nmpc_recipes_price_the_chiller_as_the_plant_does(stem):
     """The priced chiller power of ``[model.derived]`` is the plant's law on the coolant-side heat,
-    and never negative: the chiller cannot make electricity. (Unclamped, the NMPC's tail once
+    and never negative: the chiller cannot make electricity (a smooth max, within 1e-3 kW of 0). (Unclamped, the NMPC's tail once
     extrapolated a coolant warmer after the chiller than before it and priced it at −105 kW.)"""
     import casadi as ca
     import tomllib
@@ -175,5 +175,7 @@ def test_the_shipped_bev_nmpc_recipes_price_the_chiller_as_the_plant_does(stem):
     f = ca.Function("pel", list(names.values()), [pel])
     for T_amb in (35.0, -15.0):
         cop = chiller_cop(-12.0 + 0.5 * T_amb, T_amb)
-        assert float(f(10.0, 30.0, 20.0, T_amb)) == pytest.approx(0.0588 * 10.0 * 10.0 / cop, rel=1e-9)
-        assert float(f(10.0, 20.0, 30.0, T_amb)) == 0.0
+        # a smooth max(Q, 0) (0.5·(Q + sqrt(Q² + 0.1²)): IPOPT needs a twice-differentiable price;
+        # fmax's kink made the quick loop 5x slower), within 1e-4 of the law at 5.9 kW of cooling
+        assert float(f(10.0, 30.0, 20.0, T_amb)) == pytest.approx(0.0588 * 10.0 * 10.0 / cop, rel=1e-4)
+        assert 0.0 < float(f(10.0, 20.0, 30.0, T_amb)) < 1e-3
