@@ -495,7 +495,7 @@ class MPC(PredictiveController):
         info.update(Ebig=Ebig, Eubig=Eubig, W=W, GE=GE, Gs=Gs, price_big=price)
         # constraints: input box over the control horizon, soft output limits over the prediction horizon
         Tc = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(nu))
-        rows_A, lo_rows = [np.hstack([Tc, np.zeros((Nc * nu, 1))])], []
+        rows_A = [np.hstack([Tc, np.zeros((Nc * nu, 1))])]
         for s, a, b in info["lims"]:
             scale = (b - a) / 2 if np.isfinite(b - a) and b > a else 1.0
             sel = np.arange(Np) * ns + s

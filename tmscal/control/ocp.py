@@ -677,7 +677,7 @@ class OCP:
     def _assembled(self, w, P, V, Q, g, f, f_move) -> dict:
         """``jac_g``, ``grad_f`` and ``hess_lag`` assembled from the per-interval functions."""
         nx, nu, N = self.nx, self.nu, self.N
-        nb, nv, ngk = nx + nu, 2 * nx + nu, self.ng_k
+        nb, ngk = nx + nu, self.ng_k
         fns = self._fns
         base = np.arange(N) * nb  # column of v_k's first entry in w
         # Jacobian of g: the identity of the initial-state rows, then each interval's block
