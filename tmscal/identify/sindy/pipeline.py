@@ -573,24 +573,15 @@ def resolve_auto(recipe: SindyRecipe, sc: SC.Scales, roles, units) -> tuple[Sind
         done["refine.n_segments"] = ref["n_segments"]
     if ref:
         updates["refine"] = recipe.refine.model_copy(update=ref)
-    lag = {}
-    if recipe.input_lags.channels == "all":
-        lag["channels"] = list(roles.inputs)
-        done["input_lags.channels"] = lag["channels"]
-    if recipe.input_lags.grid_s == "auto":
-        lag["grid_s"] = SC.lag_grid(sc)
-        done["input_lags.grid_s"] = lag["grid_s"]
-    if lag:
-        updates["input_lags"] = recipe.input_lags.model_copy(update=lag)
-    filt = {}
-    if recipe.input_filters.channels == "all":
-        filt["channels"] = list(roles.inputs)
-        done["input_filters.channels"] = filt["channels"]
-    if recipe.input_filters.tau_s == "auto":
-        filt["tau_s"] = SC.filter_bank(sc)
-        done["input_filters.tau_s"] = filt["tau_s"]
-    if filt:
-        updates["input_filters"] = recipe.input_filters.model_copy(update=filt)
+    for section, key, rule in (("input_lags", "grid_s", SC.lag_grid), ("input_filters", "tau_s", SC.filter_bank)):
+        spec, resolved = getattr(recipe, section), {}
+        if spec.channels == "all":
+            resolved["channels"] = list(roles.inputs)
+        if getattr(spec, key) == "auto":
+            resolved[key] = rule(sc)
+        done.update({f"{section}.{k}": v for k, v in resolved.items()})
+        if resolved:
+            updates[section] = spec.model_copy(update=resolved)
     fams = recipe.library.families
     if any(f.get("kind") == "physics" for f in fams):
         derived = physics_families(roles, units)
