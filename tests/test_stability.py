@@ -39,7 +39,10 @@ def test_lsi_agrees_with_slsqp():
                                 constraints=[{"type": "ineq", "fun": lambda x: h - C @ x, "jac": lambda x: -C}],
                                 method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
         xi = lsi(A, g, C, h)
-        obj = lambda x: x @ A @ x - 2 * g @ x
+
+        def obj(x):
+            return x @ A @ x - 2 * g @ x
+
         assert (C @ xi - h).max() < 1e-10
         assert obj(xi) <= obj(ref.x) + 1e-9 * abs(obj(ref.x))  # SLSQP stops within ~1e-6 of the optimum
         np.testing.assert_allclose(xi, ref.x, atol=1e-5)
