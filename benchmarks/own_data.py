@@ -14,8 +14,9 @@ slow drifts), sensor noise and the logger's quantisation:
     internal gain that wanders; 5-minute steps over several days, time in hours.
 ``wall``
     A wall in a climate chamber: inside and outside air temperatures in, the heat flux at the
-    inside surface out (W/m², crossing zero); a 5-node conduction model of a concrete panel
-    behind surface films; 10 s steps.
+    inside surface out (W/m², crossing zero); a 6-node conduction model of a 0.2 m
+    uninsulated brick wall behind surface films (a real wall's slow conduction: its memory, about
+    a day, is as long as the test window); 10 s steps.
 
 Run ``python benchmarks/own_data.py DIR`` to write all three (``--seed``).
 """
@@ -230,12 +231,12 @@ def make_wall(folder: Path, seed: int = 0, days: float = 3.0) -> tuple[Path, Pat
         v += (To[k] - v) * dt / 3600.0
         To_s[k] = v
     s = rng.uniform(0.9, 1.1, 3)
-    # a 0.1 m lightweight-concrete test panel in 5 nodes (per m²): its memory, a few hours, is short
-    # against the test window, as a panel in a climate chamber is built to have
-    n_nodes = 5
-    dx = np.full(n_nodes, 0.1 / n_nodes)
-    kk = np.full(n_nodes, 0.5 * s[0])
-    C = np.full(n_nodes, 0.9e6 * s[1]) * dx
+    # an uninsulated brick wall, 0.2 m in 6 nodes (per m²): L² ρc / k ≈ 0.04 · 1.6e6 / 0.8 s ≈ 22 h, the
+    # slow conduction of a real wall (a thin test panel's few hours would make the memory easy)
+    n_nodes = 6
+    dx = np.full(n_nodes, 0.2 / n_nodes)
+    kk = np.full(n_nodes, 0.8 * s[0])
+    C = np.full(n_nodes, 1.6e6 * s[1]) * dx
     R_half = dx / (2 * kk)
     h_i, h_o = 7.7 * s[2], 25.0
     R_links = R_half[:-1] + R_half[1:]

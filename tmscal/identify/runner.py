@@ -190,8 +190,10 @@ def _ladder(kind, recipe, data, executor, progress):
     rows, fitted, warnings = [], [], []
     for rung in recipe.ladder:
         what = f"[[ladder]] {rung.name!r}"
+        # a kind that builds on the rungs before (a rung extending the best of them) gets them
+        earlier = {"earlier": [c for _, c in fitted]} if getattr(kind, "uses_earlier_rungs", False) else {}
         try:
-            cand = kind.select(recipe.variant(rung.set, what), data, executor, progress)
+            cand = kind.select(recipe.variant(rung.set, what), data, executor, progress, **earlier)
         except ConfigError as exc:
             rows.append({"name": rung.name, "set": rung.set, "status": "not applicable", "message": str(exc)})
             continue

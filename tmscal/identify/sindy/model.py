@@ -382,37 +382,49 @@ class SindyModel(SignalNames):
         ``commands=True`` the inputs are the commands instead: each filtered copy of an input
         (``meta["input_filters"]``: copy -> (input, τ), :mod:`~tmscal.identify.sindy.input_filters`)
         is a state of its own name, and each lagged input's actuator ``τ·ż = u − z`` a state
-        ``<input>_act``, after the model's (start both at the first command).
+        ``<input>_act``, after the model's (start both at the first command), and each latent state
+        (``meta["latent"]``, :mod:`~tmscal.identify.sindy.latent`) a state of its own name, last
+        (start them at ``-A⁻¹ B u(0)``, their steady state for the first commands).
         """
         lags = {k: float(v) for k, v in self.meta.get("input_lags_s", {}).items() if v > 0} if commands else {}
         filters = {k: (str(v[0]), float(v[1])) for k, v in self.meta.get("input_filters", {}).items()} if commands else {}
+        latent = self.meta.get("latent") if commands else None
+        hidden = list(latent["states"]) if latent else []
         nx = len(self.states)
         names = [s.name for s in self.inputs]
-        real = [k for k, n in enumerate(names) if n not in filters]
+        real = [k for k, n in enumerate(names) if n not in filters and n not in hidden]
         copies = [k for k, n in enumerate(names) if n in filters]
         lagged = [k for k, s in enumerate(self.inputs) if s.name in lags]
-        x = ca.SX.sym("x", nx + len(copies) + len(lagged))
+        x = ca.SX.sym("x", nx + len(copies) + len(lagged) + len(hidden))
         u = ca.SX.sym("u", len(real))
         d = ca.SX.sym("d", len(self.disturbances))
         p = ca.SX.sym("p", int(self.active.sum()) if parametric else 0)
-        # what each of the fitted inputs is: a command, or a filtered copy of one (a state)
-        cmd = {k: u[i] for i, k in enumerate(real)} | {k: x[nx + i] for i, k in enumerate(copies)}
+        # what each of the fitted inputs is: a command, a filtered copy of one or a latent state (states)
+        n0 = nx + len(copies) + len(lagged)
+        cmd = ({k: u[i] for i, k in enumerate(real)} | {k: x[nx + i] for i, k in enumerate(copies)}
+               | {names.index(h): x[n0 + i] for i, h in enumerate(hidden)})
         act = {k: x[nx + len(copies) + i] for i, k in enumerate(lagged)}
         seen = ca.vertcat(*[act.get(k, cmd[k]) for k in range(len(self.inputs))]) if self.inputs else u
         xdot, y = self._expressions(x[:nx], seen, d, p if parametric else None)
+        zdot = []
+        if latent:
+            src = ca.vertcat(*[cmd[names.index(c)] for c in latent["sources"]])
+            zdot = [ca.mtimes(ca.DM(latent["A"]), x[n0:]) + ca.mtimes(ca.DM(latent["B"]), src)]
         xdot = ca.vertcat(xdot, *[(cmd[names.index(filters[names[k]][0])] - cmd[k]) / filters[names[k]][1] for k in copies],
-                          *[(cmd[k] - act[k]) / lags[self.inputs[k].name] for k in lagged])
+                          *[(cmd[k] - act[k]) / lags[self.inputs[k].name] for k in lagged], *zdot)
         states = tuple(Signal(self.inputs[k].name, self.inputs[k].unit, self.inputs[k].lower, self.inputs[k].upper)
                        for k in copies)
         states += tuple(Signal(f"{self.inputs[k].name}_act", self.inputs[k].unit, self.inputs[k].lower, self.inputs[k].upper)
                         for k in lagged)
+        states += tuple(self.inputs[names.index(h)] for h in hidden)
         params = tuple(Signal(n) for n in self.theta_names) if parametric else ()
         return Model.from_expressions(
             name, x=x, u=u, d=d, p=p, xdot=xdot, y=ca.vertcat(x[:nx], y),
             states=self.states + states, inputs=tuple(self.inputs[k] for k in real), disturbances=self.disturbances,
             outputs=self.states + self.outputs, params=params, p_value=self.theta if parametric else [],
             meta={"kind": MODEL_KIND, "integrator": "rk4", "n_active": self.n_active, "parametric": parametric,
-                  "input_lags_s": lags, "input_filters": {k: list(v) for k, v in filters.items()}},
+                  "input_lags_s": lags, "input_filters": {k: list(v) for k, v in filters.items()},
+                  **({"latent": latent} if latent else {})},
         )
 
     # text ------------------------------------------------------------------------------------

@@ -678,13 +678,28 @@ class SindyKind:
     name = "sindy"
     recipe_class = SindyRecipe
 
-    def select(self, recipe: SindyRecipe, data: Data, executor, progress) -> SindyCandidate:
+    uses_earlier_rungs = True
+
+    def select(self, recipe: SindyRecipe, data: Data, executor, progress, earlier=()) -> SindyCandidate:
+        if recipe.latent.n_states:
+            from tmscal.identify.sindy import latent
+
+            return latent.select(recipe, data, list(earlier), executor, progress)
         return fit_select(recipe, data, executor, progress)
 
     def finish(self, cand: SindyCandidate, executor, progress) -> SindyResult:
         stage_s = dict(cand.stage_s)
         t0 = time.perf_counter()
-        final, refit_info, warnings = refit(cand, executor, progress)
+        latent = cand.recipe.latent.n_states > 0
+        if latent:
+            from tmscal.identify.sindy.latent import apply_latent
+            from tmscal.identify.sindy.latent import refit as latent_refit
+
+            final, refit_info, warnings = latent_refit(cand, executor, progress)
+            # the latent columns follow the final model's dynamics
+            cand = replace(cand, pieces={s: apply_latent(v, final[None]) for s, v in cand.pieces.items()})
+        else:
+            final, refit_info, warnings = refit(cand, executor, progress)
         stage_s["refit"] = time.perf_counter() - t0
         filters = {n: list(v) for n, v in _plan(cand.recipe, cand.data.roles).items()}
         for m in (*final.values(), *cand.selected.models.values()):
@@ -708,6 +723,11 @@ class SindyKind:
         apply_filters(pieces, res.roles.inputs, _plan(res.recipe, res.roles))
         if res.input_lags:
             apply_lags(pieces, res.setup.roles.inputs, res.input_lags)
+        model = res.final.get(None)
+        if model is not None and "latent" in model.meta:
+            from tmscal.identify.sindy.latent import apply_latent
+
+            pieces[:] = apply_latent(pieces, model)
 
     def headline(self, res: SindyResult) -> dict:
         sel = res.selected

@@ -19,6 +19,7 @@ Sections (all optional except what the dataset cannot supply)::
     [refine]          simulation-error refinement on training segments
     [input_lags]      first-order actuator lags of the inputs, chosen on validation
     [input_filters]   first-order filtered copies of the inputs as extra inputs (a memory)
+    [latent]          unmeasured states driven by the inputs, fitted on free-run error (a ladder rung)
     [stability]       contraction constraints on the state equations (opt-in)
     [models]          "global", "per_configuration" or both (chosen on validation)
     [structure]       fixed linear relations among outputs, correlation, state reduction
@@ -241,6 +242,16 @@ class InputFiltersSpec(Section):
         return sorted(set(float(t) for t in v))
 
 
+class LatentSpec(Section):
+    n_states: int = Field(
+        default=0, ge=0, le=4,
+        description="latent (unmeasured) states z' = A z + B u, read by the state equations through one linear "
+                    "term each, fitted with all coefficients on free-run error "
+                    "(:mod:`tmscal.identify.sindy.latent`); a [[ladder]] rung that extends the best rung fitted "
+                    "before it; 0: none",
+    )
+
+
 class SindyRecipe(IdentifyRecipe):
     scaling: ScalingSpec = Field(default_factory=ScalingSpec)
     library: LibrarySpec = Field(default_factory=LibrarySpec)
@@ -249,6 +260,7 @@ class SindyRecipe(IdentifyRecipe):
     refine: RefineSpec = Field(default_factory=RefineSpec)
     input_lags: InputLagsSpec = Field(default_factory=InputLagsSpec)
     input_filters: InputFiltersSpec = Field(default_factory=InputFiltersSpec)
+    latent: LatentSpec = Field(default_factory=LatentSpec)
     stability: StabilitySpec = Field(default_factory=StabilitySpec)
     models: ModelsSpec = Field(default_factory=ModelsSpec)
     structure: StructureSpec = Field(default_factory=StructureSpec)
