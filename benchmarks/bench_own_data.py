@@ -10,7 +10,8 @@
    written for each, on the same split.
 
 Free-run test RMSE per channel, in the channel's unit. Run ``python benchmarks/bench_own_data.py``
-(``--seeds 0 1 2`` for more stand-ins; about a minute per seed on 2 cores).
+(``--seeds 0 1 2`` for more stand-ins; about ten minutes per seed on 2 busy cores, most of it the
+wall's latent-state fits on 13 000 samples).
 """
 
 from __future__ import annotations
@@ -38,9 +39,12 @@ TEMPLATE = shipped_recipes() / "template-sindy.toml"
 DAISY = {"daisy-heating": "daisy-heating-sindy", "daisy-exchanger": "daisy-exchanger-sindy", "daisy-dryer": "daisy-dryer-sindy"}
 
 
+JOBS = ["--jobs", "1"]
+
+
 def _identify(recipe: Path, out: Path, store_dir: Path, *extra: str) -> dict:
     t0 = time.perf_counter()
-    code = run(["identify", str(recipe), "--out", str(out), "--store", str(store_dir), "--quiet", "--jobs", "2", *extra])
+    code = run(["identify", str(recipe), "--out", str(out), "--store", str(store_dir), "--quiet", *JOBS, *extra])
     name = recipe.stem
     summary = json.loads((out / name / "latest" / "summary.json").read_text())
     m = summary["metrics"]
@@ -62,7 +66,9 @@ ROLES = {"rig": (["T1", "T2"], ["Q1", "Q2"]), "building": (["T_in"], ["P_heat", 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes per identify run (the machine is shared)")
     a = ap.parse_args(argv)
+    JOBS[1] = str(a.jobs)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rows = []

@@ -13,8 +13,9 @@ from tmscal.data import store
 from tmscal.data.dataset import Channel, Dataset
 from tmscal.identify.sindy import latent as LT
 from tmscal.identify.sindy.model import SindyModel
-from tmscal.identify.sindy.pipeline import identify
+from tmscal.identify.sindy.pipeline import SINDY, headline, identify
 from tmscal.identify.sindy.recipe import SindyRecipe
+from tmscal.models.artifacts import load_model
 from tmscal.models.simulate import simulate
 
 # x' = -0.05 x + 0.02 u + 0.08 z (measured), z' = (u - z)/40 (not): eigenvalues -0.05 and -0.025
@@ -77,12 +78,17 @@ def test_the_hidden_state_is_recovered_from_the_first_state_alone(hidden):
     # measured 0.0063 K (the noise is 0.005 K) against 0.43 K for the linear rung on validation
     assert res.ladder[1]["validation_sim_rmse"]["x"] < 0.01 < lin["validation_sim_rmse"]["x"] / 20
     assert res.sets["test"].rmse["x"] < 0.01
+    _, _, notes = SINDY.describe(res, headline(res))
+    assert any(n.startswith("Latent states latent1: z' = A z + B u over u, time constants ") for n in notes)
 
 
 def test_the_latent_model_reloads_in_a_fresh_process(hidden, tmp_path):
     m = hidden.final[None]
     again = SindyModel.load(m.save(tmp_path / "own.json"))
     assert again.meta["latent"] == json.loads(json.dumps(m.meta["latent"]))
+    # the run's own artifact through load_model: fitted (the series an input) or on the commands (a state)
+    assert load_model(tmp_path / "own.json").input_names == ["u", "latent1"]
+    assert load_model(tmp_path / "own.json", commands=True).state_names == ["x", "latent1"]
     path = m.save_model(tmp_path / "model.json", "hidden")
     cmd = m.to_model("commands", commands=True)
     assert cmd.state_names == ["x", m.meta["latent"]["states"][0]] and cmd.input_names == ["u"]

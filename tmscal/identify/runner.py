@@ -21,6 +21,9 @@ runner does the rest, the way a grid search wraps any estimator:
 6. the run: warnings to ``ctx.warn``, the shared metrics merged with the kind's, the document
    (shared blocks and the kind's sections), the kind's artifacts.
 
+A kind whose ``select`` builds on the rungs fitted before it (SINDy's latent-state rung extends
+the best of them) sets ``uses_earlier_rungs = True`` and takes them as ``earlier``.
+
 Register a kind with :func:`register_kind`; its recipe class derives from
 :class:`~tmscal.identify.spec.IdentifyRecipe`.
 """

@@ -755,6 +755,13 @@ class SindyKind:
         notes = []
         if res.input_lags:
             notes.append("Actuator lags: " + ", ".join(f"{c} {t:g} s" for c, t in res.input_lags.items()) + ".")
+        model = res.final.get(None)
+        lat = model.meta.get("latent") if isinstance(model, SindyModel) else None
+        if lat:
+            lam = np.linalg.eigvals(np.asarray(lat["A"]))
+            notes.append(f"Latent states {', '.join(lat['states'])}: z' = A z + B u over {', '.join(lat['sources'])}, time "
+                         f"constants {', '.join(f'{-1 / v.real:.4g}' for v in lam if v.real < 0) or 'none (not stable)'} s "
+                         "(from A's eigenvalues); each test piece starts them from the inputs logged before it.")
         return what, size, notes
 
     def metrics(self, res: SindyResult) -> dict:
