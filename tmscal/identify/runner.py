@@ -21,6 +21,9 @@ runner does the rest, the way a grid search wraps any estimator:
 6. the run: warnings to ``ctx.warn``, the shared metrics merged with the kind's, the document
    (shared blocks and the kind's sections), the kind's artifacts.
 
+A kind whose ``select`` builds on the rungs fitted before it (SINDy's latent-state rung extends
+the best of them) sets ``uses_earlier_rungs = True`` and takes them as ``earlier``.
+
 Register a kind with :func:`register_kind`; its recipe class derives from
 :class:`~tmscal.identify.spec.IdentifyRecipe`.
 """
@@ -190,8 +193,10 @@ def _ladder(kind, recipe, data, executor, progress):
     rows, fitted, warnings = [], [], []
     for rung in recipe.ladder:
         what = f"[[ladder]] {rung.name!r}"
+        # a kind that builds on the rungs before (a rung extending the best of them) gets them
+        earlier = {"earlier": [c for _, c in fitted]} if getattr(kind, "uses_earlier_rungs", False) else {}
         try:
-            cand = kind.select(recipe.variant(rung.set, what), data, executor, progress)
+            cand = kind.select(recipe.variant(rung.set, what), data, executor, progress, **earlier)
         except ConfigError as exc:
             rows.append({"name": rung.name, "set": rung.set, "status": "not applicable", "message": str(exc)})
             continue

@@ -678,13 +678,28 @@ class SindyKind:
     name = "sindy"
     recipe_class = SindyRecipe
 
-    def select(self, recipe: SindyRecipe, data: Data, executor, progress) -> SindyCandidate:
+    uses_earlier_rungs = True
+
+    def select(self, recipe: SindyRecipe, data: Data, executor, progress, earlier=()) -> SindyCandidate:
+        if recipe.latent.n_states:
+            from tmscal.identify.sindy import latent
+
+            return latent.select(recipe, data, list(earlier), executor, progress)
         return fit_select(recipe, data, executor, progress)
 
     def finish(self, cand: SindyCandidate, executor, progress) -> SindyResult:
         stage_s = dict(cand.stage_s)
         t0 = time.perf_counter()
-        final, refit_info, warnings = refit(cand, executor, progress)
+        latent = cand.recipe.latent.n_states > 0
+        if latent:
+            from tmscal.identify.sindy.latent import apply_latent
+            from tmscal.identify.sindy.latent import refit as latent_refit
+
+            final, refit_info, warnings = latent_refit(cand, executor, progress)
+            # the latent columns follow the final model's dynamics
+            cand = replace(cand, pieces={s: apply_latent(v, final[None]) for s, v in cand.pieces.items()})
+        else:
+            final, refit_info, warnings = refit(cand, executor, progress)
         stage_s["refit"] = time.perf_counter() - t0
         filters = {n: list(v) for n, v in _plan(cand.recipe, cand.data.roles).items()}
         for m in (*final.values(), *cand.selected.models.values()):
@@ -708,6 +723,11 @@ class SindyKind:
         apply_filters(pieces, res.roles.inputs, _plan(res.recipe, res.roles))
         if res.input_lags:
             apply_lags(pieces, res.setup.roles.inputs, res.input_lags)
+        model = res.final.get(None)
+        if model is not None and "latent" in model.meta:
+            from tmscal.identify.sindy.latent import apply_latent
+
+            pieces[:] = apply_latent(pieces, model)
 
     def headline(self, res: SindyResult) -> dict:
         sel = res.selected
@@ -735,6 +755,13 @@ class SindyKind:
         notes = []
         if res.input_lags:
             notes.append("Actuator lags: " + ", ".join(f"{c} {t:g} s" for c, t in res.input_lags.items()) + ".")
+        model = res.final.get(None)
+        lat = model.meta.get("latent") if isinstance(model, SindyModel) else None
+        if lat:
+            lam = np.linalg.eigvals(np.asarray(lat["A"]))
+            notes.append(f"Latent states {', '.join(lat['states'])}: z' = A z + B u over {', '.join(lat['sources'])}, time "
+                         f"constants {', '.join(f'{-1 / v.real:.4g}' for v in lam if v.real < 0) or 'none (not stable)'} s "
+                         "(from A's eigenvalues); each test piece starts them from the inputs logged before it.")
         return what, size, notes
 
     def metrics(self, res: SindyResult) -> dict:
