@@ -6,7 +6,7 @@ import pytest
 from tests._loops import B, C, K, T1, T2, lag_integral, two_lag_loop
 from tmscal.calibrate.fitness import (
     CLASS_BETWEEN, CLASS_OFF, CLASS_ON, FitnessProblem, FitnessSpec, LoopSpec, evaluate_condition, fitness_grid,
-    fitness_values,
+    best_candidate, fitness_values,
 )
 from tmscal.calibrate.trim import Trim
 
@@ -79,6 +79,19 @@ def test_fitness_values_edge_cases():
     np.testing.assert_allclose(F_r, [1.0, 0.0])
     np.testing.assert_allclose(F_d, [2.0, 0.0])  # a disturbance that cannot push imposes nothing
     np.testing.assert_allclose(F, [2.0, 0.0])
+
+
+def test_no_disturbance_can_push_is_the_best_candidate_not_a_dropped_one():
+    # candidate 1: neither disturbance direction moves the output away (both integrals <= 0)
+    I_up, I_um = np.array([2.0, 1.0, 3.0, np.nan]), np.array([1.0, 2.0, 0.5, 1.0])
+    I_dp, I_dm = np.array([0.5, 0.0, -0.1, 1.0]), np.array([1.0, -0.2, -0.3, 1.0])
+    F_r, F_d, F = fitness_values(I_up, I_um, I_dp, I_dm, 1.0)
+    np.testing.assert_allclose(F_r[:3], [1.0, 1.0, 0.5])
+    assert np.isposinf(F_d[1]) and np.isposinf(F[1]) and np.isposinf(F[2])
+    assert np.isnan(F[3])  # a NaN integral stays NaN (not a candidate)
+    assert best_candidate(F, F_r) == 1  # the infinite ones ranked by F_r
+    assert best_candidate(np.array([1.0, np.nan, 3.0]), np.ones(3)) == 2
+    assert best_candidate(np.full(2, np.nan), np.ones(2)) == -1
 
 
 def test_trim_reports_sides_and_bisects():

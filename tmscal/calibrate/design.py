@@ -61,7 +61,7 @@ def tolerant_classes(result, tolerance: float) -> np.ndarray:
         ok[result.optimal_class] = True
         return ok
     best = class_best_fitness(result)
-    ok[:] = np.isfinite(best) & (best >= (1.0 - tolerance) * result.F[result.best])
+    ok[:] = ~np.isnan(best) & (best >= (1.0 - tolerance) * result.F[result.best])
     ok[result.optimal_class] = True
     return ok
 
@@ -120,7 +120,7 @@ def validate_map(classes_of, grid: FitnessGrid, slow_of=None, tolerance: float =
     if slow_of is not None:
         slow = np.asarray(slow_of(grid.conditions, grid.setpoints), dtype=float)
         for r, q in zip(grid.results, slow):
-            if r.best < 0:
+            if r.best < 0 or not np.isfinite(r.F[r.best]):  # no fitness ratio where no disturbance can push
                 continue
             ok = np.isfinite(r.F)
             Fq = np.interp(q, r.slow[ok], r.F[ok], left=np.nan, right=np.nan)

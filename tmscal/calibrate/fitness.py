@@ -275,16 +275,28 @@ def fitness_values(I_u_plus, I_u_minus, I_d_plus, I_d_minus, eta: float):
     """``(F_r, F_d, F)`` from the four weighted integrals, eqs. (31), (35), (28).
 
     A disturbance integral that is not positive (the disturbance cannot move the output that way)
-    imposes nothing: its ratio is +inf; ``F_r`` below zero (an actuator already beyond its limit)
-    is clipped to 0."""
+    imposes nothing: its ratio is +inf, and where neither can, ``F_d`` and ``F`` are +inf (such a
+    candidate is the best there is; :func:`best_candidate` ranks those by ``F_r``). ``F_r`` below
+    zero (an actuator already beyond its limit) is clipped to 0. NaN integrals give NaN."""
+    I_u_plus, I_u_minus, I_d_plus, I_d_minus = (np.asarray(v, dtype=float) for v in (I_u_plus, I_u_minus, I_d_plus, I_d_minus))
     with np.errstate(divide="ignore", invalid="ignore"):
-        r1 = np.where(I_d_plus > 0, I_u_minus / I_d_plus, np.inf)
-        r2 = np.where(I_d_minus > 0, I_u_plus / I_d_minus, np.inf)
-    F_r = np.maximum(np.minimum(I_u_minus, I_u_plus), 0.0)
-    F_d = np.maximum(np.minimum(r1, r2), 0.0)
-    F_d = np.where(np.isfinite(F_d), F_d, np.nan)
-    F = F_r * F_d**eta
+        r1 = np.where(I_d_plus > 0, I_u_minus / I_d_plus, np.where(np.isnan(I_d_plus), np.nan, np.inf))
+        r2 = np.where(I_d_minus > 0, I_u_plus / I_d_minus, np.where(np.isnan(I_d_minus), np.nan, np.inf))
+        F_r = np.maximum(np.minimum(I_u_minus, I_u_plus), 0.0)
+        F_d = np.maximum(np.minimum(r1, r2), 0.0)
+        F = np.where(np.isinf(F_d), np.where(F_r > 0, np.inf, 0.0), F_r * F_d**eta)
     return F_r, F_d, F
+
+
+def best_candidate(F, F_r) -> int:
+    """Index of the largest ``F`` (NaN: not a candidate), shape (n,) each; among candidates of
+    infinite ``F`` (no disturbance can move the output either way) the largest ``F_r``; -1 when
+    there is none."""
+    F, F_r = np.asarray(F, dtype=float), np.asarray(F_r, dtype=float)
+    inf = np.isposinf(F)
+    if inf.any():
+        return int(np.flatnonzero(inf)[np.argmax(F_r[inf])])
+    return int(np.nanargmax(F)) if np.any(np.isfinite(F)) else -1
 
 
 def _response_function(model: Model, dt: float, substeps: int, n_steps: int, m: int, jit: bool = False) -> ca.Function:
@@ -373,7 +385,7 @@ def evaluate_condition(problem: FitnessProblem, values, setpoint: float, trim: T
         feasible &= np.isfinite(I["u+"]) & np.isfinite(I["u-"]) & np.isfinite(I["d+"]) & np.isfinite(I["d-"])
     F_r, F_d, F = fitness_values(I["u+"], I["u-"], I["d+"], I["d-"], spec.eta)
     F = np.where(feasible, F, np.nan)
-    best = int(np.nanargmax(F)) if np.any(np.isfinite(F)) else -1
+    best = best_candidate(F, F_r)
     side = ""
     if best < 0:
         # the infeasible candidates agree on a side unless the loop is not monotonic: take the majority
