@@ -4,6 +4,7 @@ on a subset, extrapolated to the grid).
 
     python benchmarks/bench_calibrate.py                 # 500 conditions, serial and 2 jobs, peer on 10
     python benchmarks/bench_calibrate.py --n 100 --peer-n 4
+    python benchmarks/bench_calibrate.py --floor         # the proof's setpoint-step floor beside a run's RMSEs
 
 Target (issue 15): the 500-condition grid in <= 5 minutes on 2 cores with --jobs 2. The grid
 is identical whichever way it runs (checked here). Each condition: 10 heater levels, the valve
@@ -64,13 +65,50 @@ def peer_condition(problem, values, setpoint):
     return np.array(F)
 
 
+def floor(summary: Path) -> None:
+    """Per proof condition and loop, the least RMSE any controller can reach on the cycle's setpoint
+    steps alone (:func:`tmscal.calibrate.proof.setpoint_step_floor`, on the plant of the recipe),
+    beside the RMSEs of a ``dyno-calibrate`` run: baseline RMSE / floor bounds the ratio baseline /
+    new any controller can reach."""
+    import json
+
+    from tmscal.calibrate.proof import setpoint_step_floor
+
+    recipe = CalibrateRecipe.model_validate(tomllib.loads((ROOT / "recipes" / "dyno-calibrate.toml").read_text()))
+    plant = plant_model(recipe.plant.name)
+    metrics = json.loads(summary.read_text())["metrics"]["conditions"] if summary.exists() else {}
+    load = os.getloadavg()
+    print(f"setpoint-step floor on plant {plant.name!r} ({plant.nx} states); run {summary if metrics else '(none)'}; "
+          f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(f"{'loop-condition':24s} {'floor [K]':>10s} {'new [K]':>9s} {'baseline [K]':>13s} {'baseline/new':>13s} {'baseline/floor':>15s}")
+    ratios, bounds = [], []
+    t0 = time.perf_counter()
+    for cond in recipe.proof.conditions:
+        for loop, v in setpoint_step_floor(recipe, plant, cond).items():
+            key = f"{loop}-{cond.id}"
+            m = metrics.get(key, {})
+            new, base = m.get("rmse_new", float("nan")), m.get("rmse_baseline", float("nan"))
+            ratios.append(base / new)
+            bounds.append(base / v["rmse_floor"])
+            print(f"{key:24s} {v['rmse_floor']:10.3f} {new:9.3f} {base:13.3f} {base / new:13.2f} {base / v['rmse_floor']:15.2f}",
+                  flush=True)
+    print(f"median baseline/new {np.nanmedian(ratios):.2f}; median baseline/floor {np.nanmedian(bounds):.2f} "
+          f"(no controller's median ratio can exceed it); {time.perf_counter() - t0:.0f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=500)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--peer-n", type=int, default=10)
     ap.add_argument("--no-serial", action="store_true", help="skip the serial run")
+    ap.add_argument("--floor", action="store_true", help="instead: the proof's setpoint-step RMSE floor beside a run's RMSEs")
+    ap.add_argument("--summary", type=Path, default=ROOT / "reports" / "dyno-calibrate" / "latest" / "summary.json",
+                    help="with --floor: the dyno-calibrate run whose RMSEs are compared")
     a = ap.parse_args()
+    if a.floor:
+        floor(a.summary)
+        return
     recipe = CalibrateRecipe.model_validate(tomllib.loads((ROOT / "recipes" / "dyno-calibrate.toml").read_text()) | {"model": {"plant": "dyno_greybox"}})
     model = plant_model("dyno_greybox")
     setup = loop_setups(model, recipe)[0]

@@ -106,7 +106,7 @@ def _condition(F, best, side=""):
 
     F = np.asarray(F, dtype=float)
     nan = np.full(len(F), np.nan)
-    return ConditionFitness(np.zeros(4), 90.0, np.linspace(0, 4.5, len(F)), nan, np.isfinite(F), nan, nan, nan, nan,
+    return ConditionFitness(np.zeros(4), 90.0, np.linspace(0, 4.5, len(F)), nan, ~np.isnan(F), nan, nan, nan, nan,
                             nan, nan, F, best, side)
 
 
@@ -130,3 +130,16 @@ def test_tolerant_classes_and_validation_on_hand_cases():
     assert v.accuracy_within_tolerance == pytest.approx(2 / 3)
     assert v.label_ambiguous == pytest.approx(1 / 3)
     assert v.confusion == [[0, 0, 0], [0, 1, 1], [1, 0, 0]]
+
+
+def test_infinite_fitness_candidates_count_as_the_optimum():
+    from tmscal.calibrate.design import tolerant_classes, validate_map
+    from tmscal.calibrate.fitness import FitnessGrid
+
+    # levels 3 and 4: no disturbance can push the output away (F = +inf); the optimum is there (S1 or S2)
+    a = _condition([0.5, 0.8, 1.0, np.inf, np.inf], 4)
+    assert tolerant_classes(a, 0.01).tolist() == [False, True, True]
+    grid = FitnessGrid(np.zeros((1, 4)), np.full(1, 90.0), [a])
+    v = validate_map(lambda C, S: np.array([1]), grid, lambda C, S: np.array([4.5]), tolerance=0.01)
+    assert v.accuracy == 1.0 and v.label_ambiguous == 1.0
+    assert np.isnan(v.fitness_loss_mean)  # no finite optimum to lose fitness against: not counted

@@ -169,3 +169,80 @@ def scaled_params(plant: Model, patterns, factor: float) -> dict[str, float]:
     if not out:
         raise ConfigError(f"sensitivity: no parameter of plant {plant.name!r} matches {list(patterns)}")
     return out
+
+
+def approach_ise(model: Model, x0, u, d, i_y: int, target: float, t) -> float:
+    """``∫ e² dt`` (K²·s, trapezoidal) of output ``i_y`` approaching ``target`` from the state ``x0``
+    with the inputs ``u`` (n_u,) and disturbances ``d`` (n_d,) held over the grid ``t`` (n_t,), up to
+    its first arrival; the error stays at its last value if it never arrives within ``t``.
+
+    With the inputs at the limits that drive the output fastest towards the target, this is the
+    least squared error any controller can have on that setpoint step from ``x0`` (the loop is
+    monotone: no input history reaches the target sooner)."""
+    from tmscal.models.simulate import simulate
+
+    t = np.asarray(t, dtype=float)
+    sim = simulate(model, t, x0, np.tile(np.asarray(u, dtype=float), (len(t), 1)), np.tile(np.asarray(d, dtype=float), (len(t), 1)))
+    y = sim.y[:, i_y]
+    sign = 1.0 if target >= y[0] else -1.0
+    e = sign * (target - y)
+    hit = np.flatnonzero(e <= 0)
+    if len(hit):
+        k = int(hit[0])
+        frac = e[k - 1] / (e[k - 1] - e[k])  # the crossing between samples k-1 and k
+        tt = np.r_[t[:k], t[k - 1] + frac * (t[k] - t[k - 1])]
+        ee = np.r_[e[:k], 0.0]
+    else:
+        tt, ee = t, e
+    return float(np.trapezoid(ee**2, tt))
+
+
+def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondition, horizon_s: float = 900.0,
+                        levels: int = 10) -> dict[str, dict[str, float]]:
+    """The least RMSE any controller can reach on a proof condition's first setpoint step up and back
+    down, per loop: from the plant's steady state at the old setpoint with each of ``levels``
+    heater levels (valve trimmed; the other loops held by their valves), the valve and heater at the
+    limits that drive the outlet to the new setpoint fastest (:func:`approach_ise`); the least ISE
+    over the start settings, up and down, over the proof's ``duration`` (the error elsewhere counted
+    as zero). Returns ``{loop: {"ise_up", "ise_down", "rmse_floor"}}``."""
+    loops = recipe.loops
+    names = plant.disturbance_names
+    d = np.zeros(plant.nd)
+    for role, n in (("speed", recipe.signals.speed), ("load", recipe.signals.load),
+                    ("water_temperature", recipe.signals.water_temperature)):
+        d[names.index(n)] = getattr(cond, role)
+    for lp in loops:
+        d[names.index(lp.water_flow)] = cond.water_flow
+    t = np.arange(0.0, horizon_s + 0.5 * recipe.proof.dt, recipe.proof.dt)
+    out = {}
+    for lp in loops:
+        others = [o for o in loops if o.name != lp.name]
+        pts = sorted(recipe.proof.setpoints.get(lp.name, [(0.0, lp.setpoint)]))
+        if len(pts) < 2:
+            continue
+        r0, r1 = pts[0][1], pts[1][1]
+        iv, ih = plant.input_names.index(lp.valve), plant.input_names.index(lp.heater)
+        trim = Trim(plant, lp.output, lp.valve, tuple(lp.valve_limits), [DirectChannel(o.output, o.valve, tuple(o.valve_limits)) for o in others])
+        ise = {}
+        for key, start, target in (("ise_up", r0, r1), ("ise_down", r1, r0)):
+            up = target > start
+            best = math.inf
+            for q in np.linspace(lp.heater_limits[0], lp.heater_limits[1], levels):
+                for q_other in (0.0, 1.0):  # the other loops' heaters off, else full
+                    u = np.zeros(plant.nu)
+                    u[ih] = q
+                    for o in others:
+                        lo_, hi_ = o.heater_limits
+                        u[plant.input_names.index(o.heater)] = lo_ + q_other * (hi_ - lo_)
+                    res = trim.solve(u, d, [start] + [o.setpoint for o in others], state_guess(plant, float(start)))
+                    if res.status == "ok":
+                        break
+                if res.status != "ok":
+                    continue
+                push = res.u.copy()
+                push[iv] = lp.valve_limits[1] if up else lp.valve_limits[0]
+                push[ih] = lp.heater_limits[1] if up else lp.heater_limits[0]
+                best = min(best, approach_ise(plant, res.x, push, d, plant.output_names.index(lp.output), target, t))
+            ise[key] = best
+        out[lp.name] = {**ise, "rmse_floor": math.sqrt((ise["ise_up"] + ise["ise_down"]) / (recipe.proof.duration + recipe.proof.dt))}
+    return out
