@@ -65,35 +65,47 @@ def peer_condition(problem, values, setpoint):
     return np.array(F)
 
 
-def floor(summary: Path) -> None:
+def floor(summary: Path, engine_change: float | None = None) -> None:
     """Per proof condition and loop, the least RMSE any controller can reach on the cycle's setpoint
     steps alone (:func:`tmscal.calibrate.proof.setpoint_step_floor`, on the plant of the recipe),
     beside the RMSEs of a ``dyno-calibrate`` run: baseline RMSE / floor bounds the ratio baseline /
-    new any controller can reach."""
+    new any controller can reach. With ``engine_change``, the floor on the engine whose a1..a3
+    are that many times the plant's as well (``datasets make dyno --engine-change``)."""
     import json
 
+    from tmscal.calibrate.engine_change import changed_params
     from tmscal.calibrate.proof import setpoint_step_floor
 
     recipe = CalibrateRecipe.model_validate(tomllib.loads((ROOT / "recipes" / "dyno-calibrate.toml").read_text()))
     plant = plant_model(recipe.plant.name)
+    changed = plant_model(recipe.plant.name, changed_params(engine_change)) if engine_change else None
     metrics = json.loads(summary.read_text())["metrics"]["conditions"] if summary.exists() else {}
     load = os.getloadavg()
     print(f"setpoint-step floor on plant {plant.name!r} ({plant.nx} states); run {summary if metrics else '(none)'}; "
           f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print(f"{'loop-condition':24s} {'floor [K]':>10s} {'new [K]':>9s} {'baseline [K]':>13s} {'baseline/new':>13s} {'baseline/floor':>15s}")
-    ratios, bounds = [], []
+    ratios, bounds, floors, floors_changed = [], [], [], []
     t0 = time.perf_counter()
     for cond in recipe.proof.conditions:
+        other = setpoint_step_floor(recipe, changed, cond) if changed else {}
         for loop, v in setpoint_step_floor(recipe, plant, cond).items():
             key = f"{loop}-{cond.id}"
             m = metrics.get(key, {})
             new, base = m.get("rmse_new", float("nan")), m.get("rmse_baseline", float("nan"))
             ratios.append(base / new)
             bounds.append(base / v["rmse_floor"])
-            print(f"{key:24s} {v['rmse_floor']:10.3f} {new:9.3f} {base:13.3f} {base / new:13.2f} {base / v['rmse_floor']:15.2f}",
-                  flush=True)
+            floors.append(v["rmse_floor"])
+            extra = ""
+            if loop in other:
+                floors_changed.append(other[loop]["rmse_floor"])
+                extra = f"   floor ×{engine_change:g} engine {other[loop]['rmse_floor']:.3f}"
+            print(f"{key:24s} {v['rmse_floor']:10.3f} {new:9.3f} {base:13.3f} {base / new:13.2f} {base / v['rmse_floor']:15.2f}"
+                  f"{extra}", flush=True)
     print(f"median baseline/new {np.nanmedian(ratios):.2f}; median baseline/floor {np.nanmedian(bounds):.2f} "
           f"(no controller's median ratio can exceed it); {time.perf_counter() - t0:.0f} s")
+    if floors_changed:
+        print(f"mean floor: this engine {np.mean(floors):.3f} K, the ×{engine_change:g} engine {np.mean(floors_changed):.3f} K "
+              f"(ratio {np.mean(floors_changed) / np.mean(floors):.3f})")
 
 
 def main() -> None:
@@ -105,9 +117,10 @@ def main() -> None:
     ap.add_argument("--floor", action="store_true", help="instead: the proof's setpoint-step RMSE floor beside a run's RMSEs")
     ap.add_argument("--summary", type=Path, default=ROOT / "reports" / "dyno-calibrate" / "latest" / "summary.json",
                     help="with --floor: the dyno-calibrate run whose RMSEs are compared")
+    ap.add_argument("--engine-change", type=float, default=None, help="with --floor: also the floor on an engine with a1..a3 this many times")
     a = ap.parse_args()
     if a.floor:
-        floor(a.summary)
+        floor(a.summary, a.engine_change)
         return
     recipe = CalibrateRecipe.model_validate(tomllib.loads((ROOT / "recipes" / "dyno-calibrate.toml").read_text()) | {"model": {"plant": "dyno_greybox"}})
     model = plant_model("dyno_greybox")

@@ -24,7 +24,9 @@ def test_approach_ise_matches_the_lag_in_closed_form(u, target, a, c):
     m = two_lag_loop()
     x0 = np.array([40 * 0.3, 10 * 1.0 + 2 * 5.0])
     t = np.arange(0.0, 60.0, 0.01)
-    assert approach_ise(m, x0, u, [5.0], 0, target, t) == pytest.approx(_ise(a, c, T1), rel=1e-4)
+    ise, arrival = approach_ise(m, x0, u, [5.0], 0, target, t)
+    assert ise == pytest.approx(_ise(a, c, T1), rel=1e-4)
+    assert arrival == pytest.approx(T1 * np.log(-c / a), abs=1e-4)  # the crossing interpolated between samples
 
 
 def test_approach_ise_without_arrival_counts_the_whole_horizon():
@@ -33,4 +35,5 @@ def test_approach_ise_without_arrival_counts_the_whole_horizon():
     t = np.linspace(0.0, 10.0, 1001)
     # valve to 1: y -> 60 but the target 70 is never reached; e = 10 + 28 e^{-t/T1} over 10 s
     expect = 100 * 10 + 2 * 10 * 28 * T1 * (1 - np.exp(-10 / T1)) + 28**2 * T1 / 2 * (1 - np.exp(-20 / T1))
-    assert approach_ise(m, x0, (1.0, 1.0), [5.0], 0, 70.0, t) == pytest.approx(expect, rel=1e-4)
+    ise, arrival = approach_ise(m, x0, (1.0, 1.0), [5.0], 0, 70.0, t)
+    assert ise == pytest.approx(expect, rel=1e-4) and arrival == np.inf

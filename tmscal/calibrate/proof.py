@@ -171,10 +171,11 @@ def scaled_params(plant: Model, patterns, factor: float) -> dict[str, float]:
     return out
 
 
-def approach_ise(model: Model, x0, u, d, i_y: int, target: float, t) -> float:
-    """``∫ e² dt`` (K²·s, trapezoidal) of output ``i_y`` approaching ``target`` from the state ``x0``
-    with the inputs ``u`` (n_u,) and disturbances ``d`` (n_d,) held over the grid ``t`` (n_t,), up to
-    its first arrival; the error stays at its last value if it never arrives within ``t``.
+def approach_ise(model: Model, x0, u, d, i_y: int, target: float, t) -> tuple[float, float]:
+    """``(∫ e² dt, t_arrival)``: the squared error (K²·s, trapezoidal) of output ``i_y`` approaching
+    ``target`` from the state ``x0`` with the inputs ``u`` (n_u,) and disturbances ``d`` (n_d,) held
+    over the grid ``t`` (n_t,), up to its first arrival (``t_arrival``, +inf if it does not arrive
+    within ``t``: the integral then runs over all of ``t``).
 
     With the inputs at the limits that drive the output fastest towards the target, this is the
     least squared error any controller can have on that setpoint step from ``x0`` (the loop is
@@ -194,7 +195,7 @@ def approach_ise(model: Model, x0, u, d, i_y: int, target: float, t) -> float:
         ee = np.r_[e[:k], 0.0]
     else:
         tt, ee = t, e
-    return float(np.trapezoid(ee**2, tt))
+    return float(np.trapezoid(ee**2, tt)), (float(tt[-1] - t[0]) if len(hit) else math.inf)
 
 
 def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondition, horizon_s: float = 900.0,
@@ -204,7 +205,10 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
     heater levels (valve trimmed; the other loops held by their valves), the valve and heater at the
     limits that drive the outlet to the new setpoint fastest (:func:`approach_ise`); the least ISE
     over the start settings, up and down, over the proof's ``duration`` (the error elsewhere counted
-    as zero). Returns ``{loop: {"ise_up", "ise_down", "rmse_floor"}}``."""
+    as zero). The step back counts only when the fastest approach arrives at the new setpoint
+    before the schedule steps back (else no controller completes the first step, and the return
+    starts from wherever it got: only the first step is a floor then). Returns
+    ``{loop: {"ise_up", "ise_down", "t_arrival_up", "rmse_floor"}}``."""
     loops = recipe.loops
     names = plant.disturbance_names
     d = np.zeros(plant.nd)
@@ -221,12 +225,13 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
         if len(pts) < 2:
             continue
         r0, r1 = pts[0][1], pts[1][1]
+        window = pts[2][0] - pts[1][0] if len(pts) > 2 else math.inf
         iv, ih = plant.input_names.index(lp.valve), plant.input_names.index(lp.heater)
         trim = Trim(plant, lp.output, lp.valve, tuple(lp.valve_limits), [DirectChannel(o.output, o.valve, tuple(o.valve_limits)) for o in others])
         ise = {}
         for key, start, target in (("ise_up", r0, r1), ("ise_down", r1, r0)):
             up = target > start
-            best = math.inf
+            best, arrival = math.inf, math.inf
             for q in np.linspace(lp.heater_limits[0], lp.heater_limits[1], levels):
                 for q_other in (0.0, 1.0):  # the other loops' heaters off, else full
                     u = np.zeros(plant.nu)
@@ -242,7 +247,11 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
                 push = res.u.copy()
                 push[iv] = lp.valve_limits[1] if up else lp.valve_limits[0]
                 push[ih] = lp.heater_limits[1] if up else lp.heater_limits[0]
-                best = min(best, approach_ise(plant, res.x, push, d, plant.output_names.index(lp.output), target, t))
+                e2, t_arr = approach_ise(plant, res.x, push, d, plant.output_names.index(lp.output), target, t)
+                best, arrival = min(best, e2), min(arrival, t_arr)
             ise[key] = best
-        out[lp.name] = {**ise, "rmse_floor": math.sqrt((ise["ise_up"] + ise["ise_down"]) / (recipe.proof.duration + recipe.proof.dt))}
+            if key == "ise_up":
+                ise["t_arrival_up"] = arrival
+        total = ise["ise_up"] + (ise["ise_down"] if ise["t_arrival_up"] <= window else 0.0)
+        out[lp.name] = {**ise, "rmse_floor": math.sqrt(total / (recipe.proof.duration + recipe.proof.dt))}
     return out
