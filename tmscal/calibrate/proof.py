@@ -202,7 +202,8 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
                         levels: int = 10) -> dict[str, dict[str, float]]:
     """The least RMSE any controller can reach on a proof condition's first setpoint step up and back
     down, per loop: from the plant's steady state at the old setpoint with each of ``levels``
-    heater levels (valve trimmed; the other loops held by their valves), the valve and heater at the
+    heater levels (valve trimmed; the other loops held by their valves at the hottest of their
+    setpoints for a rise, the coldest for a fall), the valve and heater at the
     limits that drive the outlet to the new setpoint fastest (:func:`approach_ise`); the least ISE
     over the start settings, up and down, over the proof's ``duration`` (the error elsewhere counted
     as zero). The step back counts only when the fastest approach arrives at the new setpoint
@@ -228,6 +229,12 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
         window = pts[2][0] - pts[1][0] if len(pts) > 2 else math.inf
         iv, ih = plant.input_names.index(lp.valve), plant.input_names.index(lp.heater)
         trim = Trim(plant, lp.output, lp.valve, tuple(lp.valve_limits), [DirectChannel(o.output, o.valve, tuple(o.valve_limits)) for o in others])
+
+        def held(up: bool, others=others) -> list[float]:
+            # the other loops at the hottest of their schedules while this one rises, the coldest while it
+            # falls: their heat through the block only speeds the rise (slows the fall) -- a floor either way
+            sched = [[b for _, b in recipe.proof.setpoints.get(o.name, [(0.0, o.setpoint)])] for o in others]
+            return [max(v) if up else min(v) for v in sched]
         ise = {}
         for key, start, target in (("ise_up", r0, r1), ("ise_down", r1, r0)):
             up = target > start
@@ -239,7 +246,7 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
                     for o in others:
                         lo_, hi_ = o.heater_limits
                         u[plant.input_names.index(o.heater)] = lo_ + q_other * (hi_ - lo_)
-                    res = trim.solve(u, d, [start] + [o.setpoint for o in others], state_guess(plant, float(start)))
+                    res = trim.solve(u, d, [start] + held(up), state_guess(plant, float(start)))
                     if res.status == "ok":
                         break
                 if res.status != "ok":
@@ -247,7 +254,10 @@ def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondit
                 push = res.u.copy()
                 push[iv] = lp.valve_limits[1] if up else lp.valve_limits[0]
                 push[ih] = lp.heater_limits[1] if up else lp.heater_limits[0]
-                e2, t_arr = approach_ise(plant, res.x, push, d, plant.output_names.index(lp.output), target, t)
+                try:
+                    e2, t_arr = approach_ise(plant, res.x, push, d, plant.output_names.index(lp.output), target, t)
+                except ConfigError:  # a start outside the plant's state bounds (a heater coil beyond 200 °C): not a setting
+                    continue
                 best, arrival = min(best, e2), min(arrival, t_arr)
             ise[key] = best
             if key == "ise_up":
