@@ -169,3 +169,99 @@ def scaled_params(plant: Model, patterns, factor: float) -> dict[str, float]:
     if not out:
         raise ConfigError(f"sensitivity: no parameter of plant {plant.name!r} matches {list(patterns)}")
     return out
+
+
+def approach_ise(model: Model, x0, u, d, i_y: int, target: float, t) -> tuple[float, float]:
+    """``(∫ e² dt, t_arrival)``: the squared error (K²·s, trapezoidal) of output ``i_y`` approaching
+    ``target`` from the state ``x0`` with the inputs ``u`` (n_u,) and disturbances ``d`` (n_d,) held
+    over the grid ``t`` (n_t,), up to its first arrival (``t_arrival``, +inf if it does not arrive
+    within ``t``: the integral then runs over all of ``t``).
+
+    With the inputs at the limits that drive the output fastest towards the target, this is the
+    least squared error any controller can have on that setpoint step from ``x0`` (the loop is
+    monotone: no input history reaches the target sooner)."""
+    from tmscal.models.simulate import simulate
+
+    t = np.asarray(t, dtype=float)
+    sim = simulate(model, t, x0, np.tile(np.asarray(u, dtype=float), (len(t), 1)), np.tile(np.asarray(d, dtype=float), (len(t), 1)))
+    y = sim.y[:, i_y]
+    sign = 1.0 if target >= y[0] else -1.0
+    e = sign * (target - y)
+    hit = np.flatnonzero(e <= 0)
+    if len(hit):
+        k = int(hit[0])
+        frac = e[k - 1] / (e[k - 1] - e[k])  # the crossing between samples k-1 and k
+        tt = np.r_[t[:k], t[k - 1] + frac * (t[k] - t[k - 1])]
+        ee = np.r_[e[:k], 0.0]
+    else:
+        tt, ee = t, e
+    return float(np.trapezoid(ee**2, tt)), (float(tt[-1] - t[0]) if len(hit) else math.inf)
+
+
+def setpoint_step_floor(recipe: CalibrateRecipe, plant: Model, cond: ProofCondition, horizon_s: float = 900.0,
+                        levels: int = 10) -> dict[str, dict[str, float]]:
+    """The least RMSE any controller can reach on a proof condition's first setpoint step up and back
+    down, per loop: from the plant's steady state at the old setpoint with each of ``levels``
+    heater levels (valve trimmed; the other loops held by their valves at the hottest of their
+    setpoints for a rise, the coldest for a fall), the valve and heater at the
+    limits that drive the outlet to the new setpoint fastest (:func:`approach_ise`); the least ISE
+    over the start settings, up and down, over the proof's ``duration`` (the error elsewhere counted
+    as zero). The step back counts only when the fastest approach arrives at the new setpoint
+    before the schedule steps back (else no controller completes the first step, and the return
+    starts from wherever it got: only the first step is a floor then). Returns
+    ``{loop: {"ise_up", "ise_down", "t_arrival_up", "rmse_floor"}}``."""
+    loops = recipe.loops
+    names = plant.disturbance_names
+    d = np.zeros(plant.nd)
+    for role, n in (("speed", recipe.signals.speed), ("load", recipe.signals.load),
+                    ("water_temperature", recipe.signals.water_temperature)):
+        d[names.index(n)] = getattr(cond, role)
+    for lp in loops:
+        d[names.index(lp.water_flow)] = cond.water_flow
+    t = np.arange(0.0, horizon_s + 0.5 * recipe.proof.dt, recipe.proof.dt)
+    out = {}
+    for lp in loops:
+        others = [o for o in loops if o.name != lp.name]
+        pts = sorted(recipe.proof.setpoints.get(lp.name, [(0.0, lp.setpoint)]))
+        if len(pts) < 2:
+            continue
+        r0, r1 = pts[0][1], pts[1][1]
+        window = pts[2][0] - pts[1][0] if len(pts) > 2 else math.inf
+        iv, ih = plant.input_names.index(lp.valve), plant.input_names.index(lp.heater)
+        trim = Trim(plant, lp.output, lp.valve, tuple(lp.valve_limits), [DirectChannel(o.output, o.valve, tuple(o.valve_limits)) for o in others])
+
+        def held(up: bool, others=others) -> list[float]:
+            # the other loops at the hottest of their schedules while this one rises, the coldest while it
+            # falls: their heat through the block only speeds the rise (slows the fall) -- a floor either way
+            sched = [[b for _, b in recipe.proof.setpoints.get(o.name, [(0.0, o.setpoint)])] for o in others]
+            return [max(v) if up else min(v) for v in sched]
+        ise = {}
+        for key, start, target in (("ise_up", r0, r1), ("ise_down", r1, r0)):
+            up = target > start
+            best, arrival = math.inf, math.inf
+            for q in np.linspace(lp.heater_limits[0], lp.heater_limits[1], levels):
+                for q_other in (0.0, 1.0):  # the other loops' heaters off, else full
+                    u = np.zeros(plant.nu)
+                    u[ih] = q
+                    for o in others:
+                        lo_, hi_ = o.heater_limits
+                        u[plant.input_names.index(o.heater)] = lo_ + q_other * (hi_ - lo_)
+                    res = trim.solve(u, d, [start] + held(up), state_guess(plant, float(start)))
+                    if res.status == "ok":
+                        break
+                if res.status != "ok":
+                    continue
+                push = res.u.copy()
+                push[iv] = lp.valve_limits[1] if up else lp.valve_limits[0]
+                push[ih] = lp.heater_limits[1] if up else lp.heater_limits[0]
+                try:
+                    e2, t_arr = approach_ise(plant, res.x, push, d, plant.output_names.index(lp.output), target, t)
+                except ConfigError:  # a start outside the plant's state bounds (a heater coil beyond 200 °C): not a setting
+                    continue
+                best, arrival = min(best, e2), min(arrival, t_arr)
+            ise[key] = best
+            if key == "ise_up":
+                ise["t_arrival_up"] = arrival
+        total = ise["ise_up"] + (ise["ise_down"] if ise["t_arrival_up"] <= window else 0.0)
+        out[lp.name] = {**ise, "rmse_floor": math.sqrt(total / (recipe.proof.duration + recipe.proof.dt))}
+    return out
