@@ -88,6 +88,8 @@ def metrics(run) -> dict:
         "loops": loops,
         "wall_s": run.wall_s,
     }
+    out["n_new_not_better_rmse"] = out["n_conditions"] - out["n_new_better_rmse"]
+    out["n_new_worse_outside"] = out["n_conditions"] - out["n_new_not_worse_outside"]
     if run.coupling is not None:
         out["coupling"] = {"min_diagonal_ratio": dict(zip(run.coupling.loops, run.coupling.min_diagonal_ratio))}
     out["authority"] = {a.loop: {"valve_over_heater_at_1_rad_s": dict(zip([s[0] for s in a.settings], a.ratio_at_high))}
