@@ -147,3 +147,71 @@ def test_bad_problems_are_config_errors():
         OCP(m, horizon=10, intervals=5, cost=Cost(track={"T_1": 1.0}), bounds=Bounds.of_model(m))
     with pytest.raises(ConfigError, match="lower 2 > upper 1"):
         OCP(m, horizon=10, intervals=5, cost=Cost(track={"x": 1.0}), bounds=Bounds.from_names(m, {"u": (2.0, 3.0)}))
+
+
+def lq_problem(N, T=20.0, hessian="exact"):
+    m = lag_model()
+    b = Bounds(np.array([-np.inf]), np.array([np.inf]), np.array([-10.0]), np.array([10.0]), np.full(2, -np.inf), np.full(2, np.inf))
+    cost = Cost(track={"x": 1.0}, effort={"u": 0.5}, effort_exponent=2.0, moves={"u": 0.3}, scale={"u": 20.0})
+    return OCP(m, horizon=T, intervals=N, cost=cost, bounds=b, hessian=hessian)
+
+
+def test_gauss_newton_hessian_is_the_exact_one_on_a_linear_quadratic_problem():
+    """Linear dynamics, squared tracking and effort: no curvature is dropped, so the matrices agree
+    at any point and multipliers, and both solve to the same optimum."""
+    N = 12
+    ex, gn = lq_problem(N), lq_problem(N, hessian="gauss-newton")
+    rng = np.random.default_rng(3)
+    w, lam_g = rng.normal(size=ex.n_w), rng.normal(size=ex.n_g)
+    P = ex.parameters([0.2], np.zeros((N, 0)), 1.0, [0.5])
+    H_ex = np.array(ex._custom["hess_lag"](w, P, 0.7, lam_g))
+    H_gn = np.array(gn._custom["hess_lag"](w, P, 0.7, lam_g))
+    assert np.abs(H_ex).max() > 0.01
+    np.testing.assert_allclose(H_gn, H_ex, rtol=1e-12, atol=1e-14)
+    r_ex, r_gn = (o.solve([0.2], np.zeros((N, 0)), 1.0, [0.5]) for o in (ex, gn))
+    assert r_gn.status == "Solve_Succeeded" and r_gn.objective == pytest.approx(r_ex.objective, rel=1e-10)
+    assert gn.describe()["hessian"] == "gauss-newton"
+    lm = lq_problem(N, hessian="limited-memory")
+    assert "hess_lag" not in lm._custom and lm.options["hessian_approximation"] == "limited-memory"
+    assert lm.solve([0.2], np.zeros((N, 0)), 1.0, [0.5]).objective == pytest.approx(r_ex.objective, rel=1e-7)
+    # on a nonlinear model Gauss-Newton drops the constraints' curvature: the matrices differ
+    m = nonlinear_model()
+    kw = {"horizon": 5.0, "intervals": 5, "cost": Cost(track={"x": 1.0}), "bounds": Bounds.of_model(m)}
+    P = OCP(m, **kw).parameters([0.3], np.zeros((5, 0)), 1.0, [0.5])
+    w, lam_g = rng.uniform(0.1, 0.9, size=OCP(m, **kw).n_w), rng.normal(size=OCP(m, **kw).n_g)
+    H = [np.array(OCP(m, hessian=h, **kw)._custom["hess_lag"](w, P, 1.0, lam_g)) for h in ("exact", "gauss-newton")]
+    assert np.abs(H[0] - H[1]).max() > 1e-3 and np.all(np.linalg.eigvalsh(H[1] + np.triu(H[1], 1).T) >= -1e-12)
+
+
+def nonlinear_model() -> Model:
+    """``dx/dt = u·(1 − x) − x²/5``."""
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    return Model.from_expressions(
+        "bilinear", x=x, u=u, d=ca.SX.sym("d", 0), p=ca.SX.sym("p", 0), xdot=u * (1 - x) - x**2 / 5, y=x,
+        states=signals(["x"]), inputs=signals(["u"], lower=[0.0], upper=[1.0]), disturbances=(),
+        outputs=signals(["x"]), params=(), p_value=[])
+
+
+def test_interpolated_guess_reproduces_the_optimum_and_continues_it():
+    """The same mesh reproduces the optimum's point; a finer mesh solved from the coarse optimum
+    reaches the fine optimum (the least-squares answer) in fewer iterations than from a simulation;
+    a longer horizon's guess simulates on past the source with its last input held."""
+    coarse = lq_problem(20)
+    r = coarse.solve([0.2], np.zeros((20, 0)), 1.0, [0.5])
+    np.testing.assert_allclose(coarse.guess_from(r.t, r.x, r.u), r.w, atol=1e-12)
+    fine = lq_problem(80)
+    cold = fine.solve([0.2], np.zeros((80, 0)), 1.0, [0.5])
+    hot = fine.solve([0.2], np.zeros((80, 0)), 1.0, [0.5], guess=fine.guess_from(r.t, r.x, r.u))
+    assert hot.status == cold.status == "Solve_Succeeded"
+    assert hot.objective == pytest.approx(cold.objective, rel=1e-9)
+    np.testing.assert_allclose(hot.u, cold.u, atol=1e-4)  # to IPOPT's tolerance
+    assert hot.iterations < cold.iterations
+    X, U = fine.unpack(fine.guess_from(r.t, r.x, r.u))
+    np.testing.assert_allclose(U[::4, 0], r.u[:, 0])
+    np.testing.assert_allclose(X[::4, 0], r.x[:, 0])
+    longer = lq_problem(40, T=40.0)
+    X, U = longer.unpack(longer.guess_from(r.t, r.x, r.u))
+    np.testing.assert_allclose(X[:21, 0], r.x[:, 0], atol=1e-12)
+    np.testing.assert_allclose(U[20:, 0], r.u[-1, 0])
+    a, _ = discrete_lag(40.0, 40, longer.M)  # x_{k+1} = a x_k + (1 − a) u past the source
+    np.testing.assert_allclose(X[21:, 0], a * X[20:-1, 0] + (1 - a) * r.u[-1, 0], rtol=1e-12)

@@ -61,6 +61,10 @@ IPOPT_DEFAULTS = {
 """IPOPT options of :class:`OCP` (``options`` overrides any). An exact Hessian: Gauss-Newton did not
 converge on these problems; adaptive μ took 3.5x fewer iterations than monotone (the issue's probe)."""
 
+HESSIANS = ("exact", "gauss-newton", "limited-memory")
+"""``OCP(hessian=...)``: the exact Hessian of the Lagrangian; Gauss-Newton (``2·JᵀWJ`` of the tracking
+residuals, no constraint curvature: positive semidefinite); IPOPT's L-BFGS."""
+
 WARM_START_OPTIONS = {
     "warm_start_init_point": "yes",
     "warm_start_bound_push": 1e-9,
@@ -430,6 +434,9 @@ class OCP:
     derivatives : {"assembled", "casadi"}
         Jacobian, gradient and Hessian assembled from per-interval functions, or CasADi's own
         differentiation of the whole NLP.
+    hessian : {"exact", "gauss-newton", "limited-memory"}
+        The Hessian of the Lagrangian IPOPT gets (:data:`HESSIANS`); Gauss-Newton needs
+        ``derivatives="assembled"``.
     options : dict, optional
         IPOPT options over :data:`IPOPT_DEFAULTS`.
     warm_options : dict, optional
@@ -449,20 +456,25 @@ class OCP:
 
     def __init__(self, model: Model, *, horizon: float, intervals: int, cost: Cost, bounds: Bounds,
                  substeps: int | None = None, substep_points=None, scale: bool = True,
-                 derivatives: str = "assembled", options: dict | None = None, warm_options: dict | None = None,
-                 jit: bool = False,
+                 derivatives: str = "assembled", hessian: str = "exact", options: dict | None = None,
+                 warm_options: dict | None = None, jit: bool = False,
                  jit_flags=DEFAULT_FLAGS):
         t0 = time.perf_counter()
         if not (horizon > 0 and int(intervals) >= 1):
             raise ConfigError(f"OCP: horizon must be > 0 and intervals >= 1, got T = {horizon}, N = {intervals}")
         if derivatives not in ("assembled", "casadi"):
             raise ConfigError(f"OCP: derivatives must be 'assembled' or 'casadi', got {derivatives!r}")
+        if hessian not in HESSIANS:
+            raise ConfigError(f"OCP: hessian must be one of {', '.join(HESSIANS)}, got {hessian!r}")
+        if hessian == "gauss-newton" and derivatives != "assembled":
+            raise ConfigError("OCP: hessian = 'gauss-newton' needs derivatives = 'assembled'")
         cost.check(model)
         bounds.check(model)
         self.model, self.T, self.N, self.cost, self.bounds = model, float(horizon), int(intervals), cost, bounds
         self.dt = self.T / self.N
         self.nx, self.nu, self.nd = model.nx, model.nu, model.nd
         self.scaled, self.derivatives, self.jit, self.jit_flags = bool(scale), derivatives, bool(jit), tuple(jit_flags)
+        self.hessian = hessian
         if substeps is None:
             pts = substep_points or [("bounds midpoint", _mid(bounds.x_lo, bounds.x_hi, model.bounds("states")),
                                       0.5 * (bounds.u_lo + bounds.u_hi), np.zeros(model.nd))]
@@ -474,6 +486,8 @@ class OCP:
         self.tail = cost.terminal_s > 0
         self.tail_phi = self._tail_matrix(substep_points[0] if substep_points else None) if self.tail else None
         self.options = {**IPOPT_DEFAULTS, **(options or {})}
+        if hessian == "limited-memory":
+            self.options["hessian_approximation"] = "limited-memory"
         self.warm_options = {**WARM_START_OPTIONS, **(warm_options or {})}
         self.track_w, self.track_idx, self.effort_w, self.move_w = cost_weights(cost, model)
         self.energy_p, self.energy_idx = energy_weights(cost, model)
@@ -578,20 +592,33 @@ class OCP:
         gk = ca.vertcat(c, yc)
         lam = ca.SX.sym("lam", gk.numel())
         sigma = ca.SX.sym("sigma")
+        if self.hessian == "gauss-newton":
+            # 2·Jᵀ W J of the squared residuals, the effort's own (convex) curvature; no constraint
+            # curvature and none of the priced outputs' (PSD, so IPOPT never regularises)
+            Je = ca.jacobian(err, v)
+            H = 2 * parts["dt"] * ca.mtimes(Je.T, ca.mtimes(ca.diag(parts["w"]), Je))
+            if self.tail:
+                Jm = ca.jacobian(y_mid[self.track_idx.tolist()], v)
+                H += 2 * tail * parts["tau"] * ca.mtimes(Jm.T, ca.mtimes(ca.diag(parts["w"]), Jm))
+            if np.any(self.effort_w):
+                eff = parts["dt"] * ca.dot(parts["e"], ca.constpow(ca.fabs(u / parts["s"]), float(self.cost.effort_exponent)))
+                H += ca.hessian(eff, v)[0]
+            H = ca.triu(sigma * parts["invT"] * H)
+        else:
+            H = ca.triu(ca.hessian(sigma * L + ca.dot(lam, gk), v)[0])
         opts = {"cse": True}
         return {
             "F": ca.Function("ocp_interval", [v, q, k], [gk, L], opts),
             "J": ca.Function("ocp_interval_jac", [v, q, k], [ca.jacobian(gk, v)], opts),
             "G": ca.Function("ocp_interval_grad", [v, q, k], [ca.gradient(L, v)], opts),
-            "H": ca.Function("ocp_interval_hess", [v, q, k, sigma, lam],
-                             [ca.triu(ca.hessian(sigma * L + ca.dot(lam, gk), v)[0])], opts),
+            "H": ca.Function("ocp_interval_hess", [v, q, k, sigma, lam], [H], opts),
         }
 
     def _functions(self):
         """The per-interval functions (compiled when asked), built once per process for a model,
         sub-step count and structure: a sweep of horizons and bounds reuses them."""
         jit = self.jit and self.derivatives == "assembled"
-        key = ("ocp-interval", self.M, tuple(self.yc_idx), tuple(self.track_idx), tuple(self.energy_idx), self.tail,
+        key = ("ocp-interval", self.M, self.hessian, tuple(self.yc_idx), tuple(self.track_idx), tuple(self.energy_idx), self.tail,
                bool(np.any(self.effort_w)), float(self.cost.effort_exponent), jit, self.jit_flags if jit else ())
 
         def build():
@@ -712,7 +739,10 @@ class OCP:
         hess = ca.MX(sph, ca.mtimes(S, contrib))
         hess_lag = ca.Function("nlp_hess_l", [w, P, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"],
                                ["triu_hess_gamma_x_x"])
-        return {"jac_g": jac_g, "grad_f": grad_f, "hess_lag": hess_lag}
+        out = {"jac_g": jac_g, "grad_f": grad_f}
+        if self.hessian != "limited-memory":
+            out["hess_lag"] = hess_lag
+        return out
 
     def solver(self, warm: bool = False) -> ca.Function:
         """The IPOPT solver (built on first use; a second one with warm-start options)."""
@@ -779,6 +809,43 @@ class OCP:
         X[: len(sim.t)] = sim.x
         X = np.where(np.isfinite(X), X, x0)  # a diverged simulation: the start held after it
         return self.pack(X, u, clip=True)
+
+    def guess_from(self, t, x, u, d=None) -> np.ndarray:
+        """A primal point (scaled) from a trajectory on another mesh or horizon (a coarser OCP's
+        optimum, a shorter horizon's): states interpolated linearly at this OCP's nodes, each
+        interval's input the source's over that interval's midpoint; past the source's horizon the
+        last input held and the states simulated on from the source's last state.
+
+        Parameters
+        ----------
+        t : array_like, shape (K + 1,)
+            The source's node times from 0.
+        x : array_like, shape (K + 1, n_x)
+        u : array_like, shape (K, n_u)
+            Held over each source interval.
+        d : array_like, shape (N, n_d), optional
+            This OCP's disturbances; needed only when its horizon is longer than the source's.
+        """
+        t, x, u = np.asarray(t, float), np.asarray(x, float), np.asarray(u, float)
+        N, dt = self.N, self.dt
+        k = np.clip(np.searchsorted(t, (np.arange(N) + 0.5) * dt, side="right") - 1, 0, len(u) - 1)
+        U = u[k]
+        tn = np.arange(N + 1) * dt
+        n_in = int(np.searchsorted(tn, t[-1] + 1e-9 * dt, side="right"))
+        X = np.empty((N + 1, self.nx))
+        X[:n_in] = np.column_stack([np.interp(tn[:n_in], t, x[:, j]) for j in range(self.nx)])
+        if n_in <= N:
+            if self.nd and d is None:
+                raise ConfigError("OCP.guess_from: the source is shorter than the horizon; give this OCP's disturbances d")
+            k0 = n_in - 1
+            dd = np.asarray(d, float)[k0:] if self.nd else None
+            sim = simulate(self.model, tn[k0:] - tn[k0], X[k0], np.vstack([U[k0:], U[-1:]]),
+                           np.vstack([dd, dd[-1:]]) if self.nd else None, method="rk4", substeps=self.M,
+                           check_bounds=False)
+            tailx = np.full((N + 1 - k0, self.nx), np.nan)
+            tailx[: len(sim.t)] = sim.x
+            X[k0:] = np.where(np.isfinite(tailx), tailx, X[k0])
+        return self.pack(X, U, clip=True)
 
     def constant_guess(self, x0, u) -> np.ndarray:
         """The thesis's initial point: the initial state at every node, ``u`` at every interval."""
@@ -874,7 +941,7 @@ class OCP:
         return {"horizon_s": self.T, "intervals": self.N, "dt": self.dt, "substeps": self.M,
                 "substeps_reason": self.substep_choice.reason, "n_w": self.n_w, "n_g": self.n_g,
                 "n_path_constraints": self.n_yc * self.N, "scaled": self.scaled, "derivatives": self.derivatives,
-                "compiled": self.compile_report.to_dict() if self.compile_report else None,
+                "hessian": self.hessian, "compiled": self.compile_report.to_dict() if self.compile_report else None,
                 "ipopt": dict(self.options), "ipopt_warm": {**self.options, **self.warm_options}, "build_s": self.build_s}
 
 
