@@ -102,6 +102,9 @@ def test_sweep_solves_and_the_exact_model_replays_as_the_oracle(tree):
         assert set(r) >= {"status", "iterations", "solve_s", "objective", "input_std_frac", "T_bat_end",
                           "T_bat_end_constant_inputs"}
     assert m["solved_fraction"] == 1.0 and m["acceptable_fraction"] == 0.0 and m["skipped"] == 0
+    # continuation: each horizon's finer mesh starts from its coarser optimum, primal and dual
+    assert m["runs"]["40_20_hot"]["guess"] == "simulation" and m["runs"]["40_40_hot"]["guess"] == "40_20_hot (primal-dual)"
+    assert m["solver"] == {"hessian": "exact", "continuation": True} and m["runs"]["40_40_cold"]["hessian"] == "exact"
     # hot: 50 °C with 8 kW cooled towards 30 °C: the OCP ends nearer than the case's first input held
     hot = m["runs"]["40_40_hot"]
     assert abs(hot["T_bat_end"] - 30) < abs(hot["T_bat_end_constant_inputs"] - 30)
@@ -144,3 +147,28 @@ def test_a_missing_model_run_names_the_command_that_makes_it(tree, capsys):
     code = run(["assess-ocp", str(recipe), "--out", str(root / "elsewhere"), "--store", str(root / "store"), "--quiet"])
     assert code == 2
     assert "make it with `tmscal identify tm-sindy.toml --out" in capsys.readouterr().err
+
+
+def test_chains_put_the_long_horizons_first_and_refine_within_a_horizon():
+    from tmscal.ocp_assessment import SolveJob, _chains
+
+    def job(key, role, case, box, T, N):
+        return SolveJob(key, role, case, box, None, T, N, *[None] * 10)
+
+    jobs = [job(f"{T:g}_{N}_{c}", "sweep", c, "trusted", T, N) for T in (30.0, 1800.0) for N in (int(T / 2), int(T))
+            for c in ("hot", "cold")]
+    jobs += [job(f"{r}:{b}:hot", r, "hot", b, 1800.0, 1800) for r in ("model", "oracle") for b in ("plant", "trusted")
+             if (r, b) != ("model", "trusted")]
+    chains = _chains(jobs, continuation=True)
+    keys = [[j.key for j in c] for c in chains]
+    assert keys[:2] == [["1800_900_hot", "1800_1800_hot"], ["1800_900_cold", "1800_1800_cold"]]
+    assert keys[2:4] == [["oracle:trusted:hot", "oracle:plant:hot"], ["model:plant:hot"]]
+    assert keys[4:] == [["30_15_hot", "30_30_hot"], ["30_15_cold", "30_30_cold"]]
+    by = {j.key: j for j in jobs}
+    assert by["1800_1800_hot"].source == "1800_900_hot" and by["1800_900_hot"].source is None
+    assert by["oracle:plant:hot"].source == "oracle:trusted:hot" and by["model:plant:hot"].source is None
+    for j in jobs:
+        j.source = None
+    flat = _chains(jobs, continuation=False)
+    assert all(len(c) == 1 and c[0].source is None for c in flat) and flat[0][0].T * flat[0][0].N == 1800 * 1800
+    assert sorted(j.key for c in flat for j in c) == sorted(by)  # nothing dropped

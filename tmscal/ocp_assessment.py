@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import ConfigDict, Field, field_validator
 
-from tmscal.control.ocp import OCP, Bounds, Cost, choose_ocp_substeps, evaluate_cost, operating_points
+from tmscal.control.ocp import OCP, Bounds, Cost, OCPResult, choose_ocp_substeps, evaluate_cost, operating_points
 from tmscal.control.ocp_bounds import actuator_states, bounds_of, check_input_box, full_box, ocp_box
 from tmscal.data import store as S
 from tmscal.errors import ConfigError
@@ -93,6 +93,11 @@ class ReplaySpec(Section):
 
 class SolverSpec(Section):
     ipopt: dict[str, Any] = Field(default_factory=dict, description="IPOPT options over tmscal.control.ocp.IPOPT_DEFAULTS")
+    hessian: Literal["exact", "gauss-newton", "limited-memory"] = Field(
+        default="exact", description="the Hessian of the Lagrangian IPOPT gets (tmscal.control.ocp.HESSIANS)")
+    continuation: bool = Field(
+        default=True, description="solve each horizon's N in ascending order, each from the previous N's optimum "
+                                  "interpolated (else every run from a simulation)")
     compile: bool = Field(default=True, description="compile the per-interval functions to C (cached)")
     scale: bool = True
 
@@ -204,6 +209,8 @@ class SolveJob:
     options: dict
     compile: bool
     scale: bool
+    hessian: str = "exact"
+    source: str | None = None  # the key of the job (earlier in its chain) whose optimum is the initial point
     deadline: float = math.inf
 
 
@@ -226,26 +233,54 @@ class SolveOutcome:
     u: np.ndarray | None = None
     y: np.ndarray | None = None
     describe: dict = field(default_factory=dict)
+    hessian: str = ""
+    guess: str = ""  # the initial point: "simulation" or the key of the run it was interpolated from
 
     @property
     def success(self) -> bool:
         return self.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
-def run_job(job: SolveJob) -> SolveOutcome:
+def run_job(job: SolveJob, source: tuple[SolveJob, OCPResult] | None = None) -> tuple[SolveOutcome, OCPResult | None]:
     """Build and solve one OCP; a job that starts after its deadline is skipped, and IPOPT gets the
-    time left (its ``max_wall_time``)."""
+    time left (its ``max_wall_time``).
+
+    The initial point: with a solved ``source`` (its job and result) of the same model, its optimum
+    interpolated onto this mesh and horizon: primal and dual (:meth:`OCP.warm_start_from`) when
+    the source has this job's box (the same scaling), else primal only (:meth:`OCP.guess_from`);
+    without one, a simulation with the case's inputs held."""
     left = job.deadline - time.time()
     if left <= 0:
-        return SolveOutcome(job.key, "skipped", skipped=True, message="the wall-time budget was spent before it started")
+        return SolveOutcome(job.key, "skipped", skipped=True, message="the wall-time budget was spent before it started"), None
     ocp = OCP(job.model, horizon=job.T, intervals=job.N, cost=job.cost, bounds=job.bounds, substep_points=job.substep_points,
-              scale=job.scale, options={**job.options, "max_wall_time": max(1.0, left)}, jit=job.compile)
-    res = ocp.solve(job.x0, job.d, job.r, job.u_prev, guess_inputs=job.u_prev)
-    return SolveOutcome(
+              scale=job.scale, hessian=job.hessian, options={**job.options, "max_wall_time": max(1.0, left)}, jit=job.compile)
+    args = (job.x0, job.d, job.r, job.u_prev)
+    if source is None:
+        res, guess = ocp.solve(*args, guess_inputs=job.u_prev), "simulation"
+    elif source[0].box == job.box:
+        res, guess = ocp.solve(*args, warm_start=ocp.warm_start_from(source[1], job.d)), f"{source[0].key} (primal-dual)"
+    else:
+        res = ocp.solve(*args, guess=ocp.guess_from(source[1].t, source[1].x, source[1].u, job.d))
+        guess = f"{source[0].key} (primal)"
+    out = SolveOutcome(
         job.key, res.status, iterations=res.iterations, solve_s=res.wall_s, build_s=ocp.build_s,
         objective=res.objective if np.isfinite(res.objective) else None, cost_terms=res.cost_terms, substeps=ocp.M,
         substeps_reason=ocp.substep_choice.reason, relaxed=res.relaxed, message=res.message,
-        t=res.t, x=res.x, u=res.u, y=res.y, describe=ocp.describe())
+        t=res.t, x=res.x, u=res.u, y=res.y, describe=ocp.describe(), hessian=ocp.hessian, guess=guess)
+    return out, res
+
+
+def run_chain(chain: list[SolveJob]) -> list[SolveOutcome]:
+    """Solve a chain's jobs in order, each from its ``source`` job's optimum if that solved
+    (continuation over meshes and horizons, :func:`run_job`), else from a simulation."""
+    out, solved = [], {}
+    for job in chain:
+        src = solved.get(job.source)
+        o, res = run_job(job, (src[0], src[1]) if src else None)
+        out.append(o)
+        if o.status == "Solve_Succeeded":
+            solved[job.key] = (job, res)
+    return out
 
 
 # --- the assessment --------------------------------------------------------------------------
@@ -386,11 +421,14 @@ def assess(recipe: OCPRecipe, ctx) -> Assessment:
     compile_s, compile_note = _warm_compile(recipe, ms, ps, cost, cases, model, plant)
 
     jobs = _jobs(recipe, ms, ps, cost, cases, names, r_vec)
+    chains = _chains(jobs, recipe.solver.continuation)
     t0 = time.time()
     deadline = t0 + recipe.sweep.budget_s
     for j in jobs:
         j.deadline = deadline
-    outcomes = ctx.executor.map(run_job, jobs, ctx.progress, "OCP solves") if ctx.executor is not None else [run_job(j) for j in jobs]
+    done = ctx.executor.map(run_chain, chains, ctx.progress, "OCP solve chains") if ctx.executor is not None \
+        else [run_chain(c) for c in chains]
+    outcomes = [o for chain in done for o in chain]
     spent = time.time() - t0
     for j in jobs:  # keep the results, not the arrays, of the jobs
         j.d = j.r = None
@@ -413,7 +451,8 @@ def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: li
         d = case.disturbances(m, T / N, N)
         b = setup.bounds[box]
         return SolveJob(key, role, case.name, box, m, T, N, x0, d, np.repeat(r_vec[None, :], N, 0), u0, b, cost,
-                        operating_points(m, x0, d[0], b), opts, recipe.solver.compile, recipe.solver.scale)
+                        operating_points(m, x0, d[0], b), opts, recipe.solver.compile, recipe.solver.scale,
+                        recipe.solver.hessian)
 
     mode = recipe.bounds.mode
     for T, N, c in _sweep_keys(recipe.sweep, names):
@@ -428,6 +467,42 @@ def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: li
                     jobs.append(job(f"model:{box}:{c}", "model", by_name[c], box, ms, T, N))
                 jobs.append(job(f"oracle:{box}:{c}", "oracle", by_name[c], box, ps, T, N))
     return jobs
+
+
+def _chains(jobs: list[SolveJob], continuation: bool) -> list[list[SolveJob]]:
+    """The jobs as chains for :func:`run_chain`, each job's ``source`` set, the costliest first.
+
+    With ``continuation``: one chain per case and sweep horizon, ``N`` ascending, the first from a
+    simulation and each next from the one before, refined (primal-dual, :meth:`OCP.warm_start_from`);
+    the replay's oracle solves of a case one chain (the other box's from the first's optimum,
+    primal); each other job a chain of its own. (Measured: a shorter horizon's optimum extended to
+    a longer one is a worse start than a simulation, so horizons are not chained.)
+
+    Order: by horizon, longest first; at equal horizon the sweep's chains, then the replay's; then
+    by ``Σ N``. So the solves that cost the most start first (a budget cut falls on the short
+    horizons) and a parallel map is not left waiting on one long solve at its end. Without
+    ``continuation`` every job is a chain of its own, from a simulation, in the same order."""
+    groups: dict = {}
+    for j in jobs:
+        if not continuation:
+            key = (j.key,)
+        elif j.role == "sweep":
+            key = ("sweep", j.case, j.T)
+        elif j.role == "oracle":
+            key = ("oracle", j.case, j.T)
+        else:
+            key = (j.key,)
+        groups.setdefault(key, []).append(j)
+    chains = []
+    for key, g in groups.items():
+        if key[0] == "oracle":
+            g = sorted(g, key=lambda j: j.box != "trusted")
+        else:
+            g = sorted(g, key=lambda j: j.N)
+        for a, b in zip(g, g[1:]):
+            b.source = a.key
+        chains.append(g)
+    return sorted(chains, key=lambda c: (-max(j.T for j in c), c[0].role != "sweep", -sum(j.N for j in c)))
 
 
 def _warm_compile(recipe, ms: Setup, ps: Setup, cost: Cost, cases, model, plant) -> tuple[float, str]:
@@ -450,7 +525,7 @@ def _warm_compile(recipe, ms: Setup, ps: Setup, cost: Cost, cases, model, plant)
             for dt in sorted(dts):
                 d = cases[0].disturbances(m, dt, 1)
                 ocp = OCP(m, horizon=dt, intervals=1, cost=cost, bounds=b, substep_points=operating_points(m, x0, d[0], b),
-                          scale=recipe.solver.scale, jit=True)
+                          scale=recipe.solver.scale, hessian=recipe.solver.hessian, jit=True)
                 rep = ocp.compile_report
                 key = (m.name, ocp.M, tuple(ocp.yc_idx))
                 if key not in seen:
@@ -557,7 +632,8 @@ def metrics(a: Assessment) -> dict:
                  "input_std_frac": input_std_frac(o.u, scale) if o.success else None,
                  "T_bat_end": float(o.y[-1, yi]) if o.success else None,
                  "T_bat_end_constant_inputs": float(const["y"][k_end, yi]) if k_end < len(const["y"]) else None,
-                 "substeps": o.substeps, "build_s": o.build_s if not o.skipped else None}
+                 "substeps": o.substeps, "build_s": o.build_s if not o.skipped else None,
+                 "hessian": o.hessian or None, "guess": o.guess or None}
         runs[run_key(j.T, j.N, j.case)] = entry
         if o.success and j.T >= a.recipe.sweep.act_min_horizon_s:
             act_ok.append(entry["input_std_frac"] >= 0.05)
@@ -569,6 +645,7 @@ def metrics(a: Assessment) -> dict:
            "inputs_act_fraction": float(np.mean(act_ok)) if act_ok else None,
            "nearer_than_constant_fraction": float(np.mean(nearer_ok)) if nearer_ok else None,
            "budget_s": a.recipe.sweep.budget_s, "solves_wall_s": a.budget_spent_s, "compile_s": a.compile_s,
+           "solver": {"hessian": a.recipe.solver.hessian, "continuation": a.recipe.solver.continuation},
            "substeps": sorted({o.substeps for o in a.outcomes.values() if o.substeps}),
            "model": {"name": model.name, **{k: v for k, v in a.resolved.provenance.items() if k != "command_line"}},
            "bounds": {"mode": a.recipe.bounds.mode, "margin": a.recipe.bounds.margin,

@@ -128,9 +128,12 @@ def _sweep(doc, a: Assessment, m: dict) -> None:
     for key, v in m["runs"].items():
         T, N, c = key.split("_")
         rows.append([float(T), int(N), c, v["status"], v["iterations"], v["solve_s"], v["objective"], v["input_std_frac"],
-                     v["T_bat_end"], v["T_bat_end_constant_inputs"]])
+                     v["T_bat_end"], v["T_bat_end_constant_inputs"], v.get("guess") or "–"])
     s.tables.append(Table("Runs", ["T [s]", "N", "case", "status", "iterations", "solve [s]", "objective [K²·s]",
-                                   "max input std / range", "T_bat end [°C]", "T_bat end, constant inputs [°C]"], rows))
+                                   "max input std / range", "T_bat end [°C]", "T_bat end, constant inputs [°C]",
+                                   "initial point"], rows,
+                          note=f"Hessian: {r.solver.hessian}; initial point: a simulation with the case's inputs held, "
+                               "or the named run's optimum interpolated onto this mesh (continuation)"))
     s.tables.append(Table("Statuses", ["status", "runs"], sorted(m["status_counts"].items())))
 
 

@@ -847,6 +847,35 @@ class OCP:
             X[k0:] = np.where(np.isfinite(tailx), tailx, X[k0])
         return self.pack(X, U, clip=True)
 
+    def warm_start_from(self, res: "OCPResult", d=None) -> WarmStart:
+        """A primal-dual point from an optimum on another mesh or a shorter horizon (same bounds and
+        scaling): the primal of :meth:`guess_from`; the continuity multipliers (a sampled costate,
+        mesh-independent) interpolated at the node times; the bound and path multipliers (a density
+        per interval) interpolated and scaled by the ratio of the interval lengths; past the source's
+        horizon, zero."""
+        w = self.guess_from(res.t, res.x, res.u, d)
+        nx, nu, N, ratio = self.nx, self.nu, self.N, self.dt / float(res.t[1] - res.t[0])
+        K = len(res.u)
+        tn, tmid = np.arange(N + 1) * self.dt, (np.arange(N) + 0.5) * self.dt
+        src_nodes, src_mid = res.t, 0.5 * (res.t[:-1] + res.t[1:])
+
+        def at(t_new, t_src, v):  # (len(t_src), n) -> (len(t_new), n), zero past the source
+            out = np.column_stack([np.interp(t_new, t_src, v[:, j]) for j in range(v.shape[1])]) if v.shape[1] \
+                else np.zeros((len(t_new), 0))
+            out[t_new > t_src[-1] + 1e-9 * self.dt] = 0.0
+            return out
+
+        nb = nx + nu
+        lx = np.asarray(res.lam_x, float)
+        LX = np.vstack([lx[: K * nb].reshape(K, nb)[:, :nx], lx[K * nb :][None, :]])
+        LU = lx[: K * nb].reshape(K, nb)[:, nx:]
+        lam_x = np.r_[np.hstack([at(tn[:-1], src_nodes, LX), at(tmid, src_mid, LU)]).ravel(),
+                      at(tn[-1:], src_nodes, LX)[0]] * ratio
+        cont = at(tn[1:], src_nodes[1:], np.asarray(res.lam_continuity, float))
+        path = at(tn[1:], src_nodes[1:], np.asarray(res.lam_path, float)) * ratio
+        lam_g = np.r_[np.asarray(res.lam_g, float)[:nx], np.hstack([cont, path]).ravel()]
+        return WarmStart(w, lam_x, lam_g)
+
     def constant_guess(self, x0, u) -> np.ndarray:
         """The thesis's initial point: the initial state at every node, ``u`` at every interval."""
         N = self.N
