@@ -161,14 +161,14 @@ def test_chains_put_the_long_horizons_first_and_refine_within_a_horizon():
              if (r, b) != ("model", "trusted")]
     chains = _chains(jobs, continuation=True)
     keys = [[j.key for j in c] for c in chains]
-    assert keys[:2] == [["1800_900_hot", "1800_1800_hot"], ["1800_900_cold", "1800_1800_cold"]]
-    assert keys[2:4] == [["oracle:trusted:hot", "oracle:plant:hot"], ["model:plant:hot"]]
-    assert keys[4:] == [["30_15_hot", "30_30_hot"], ["30_15_cold", "30_30_cold"]]
+    # the costliest first, then from the cheapest up: neither the long nor the short runs are starved
+    assert keys == [["1800_900_hot", "1800_1800_hot"], ["30_15_hot", "30_30_hot"], ["30_15_cold", "30_30_cold"],
+                    ["1800_900_cold", "1800_1800_cold"], ["oracle:trusted:hot", "oracle:plant:hot"], ["model:plant:hot"]]
     by = {j.key: j for j in jobs}
     assert by["1800_1800_hot"].source == "1800_900_hot" and by["1800_900_hot"].source is None
     assert by["oracle:plant:hot"].source == "oracle:trusted:hot" and by["model:plant:hot"].source is None
     for j in jobs:
         j.source = None
     flat = _chains(jobs, continuation=False)
-    assert all(len(c) == 1 and c[0].source is None for c in flat) and flat[0][0].T * flat[0][0].N == 1800 * 1800
+    assert all(len(c) == 1 and c[0].source is None for c in flat) and flat[0][0].key == "1800_1800_hot"
     assert sorted(j.key for c in flat for j in c) == sorted(by)  # nothing dropped

@@ -478,9 +478,12 @@ def _chains(jobs: list[SolveJob], continuation: bool) -> list[list[SolveJob]]:
     primal); each other job a chain of its own. (Measured: a shorter horizon's optimum extended to
     a longer one is a worse start than a simulation, so horizons are not chained.)
 
-    Order: by horizon, longest first; at equal horizon the sweep's chains, then the replay's; then
-    by ``Σ N``. So the solves that cost the most start first (a budget cut falls on the short
-    horizons) and a parallel map is not left waiting on one long solve at its end. Without
+    Order: the costliest chain first (the longest horizon's sweep chain of the first case), then the
+    others from the cheapest up (by horizon; at equal horizon the sweep's chains, then the oracle's,
+    then the model's other box; then by ``Σ N``). So with ``--jobs 2`` one worker starts on the longest solves at once
+    while the other clears the short horizons and then takes the next long chain: neither the
+    expensive runs (an ascending order left them to the budget's end) nor the cheap ones (a
+    descending order, measured: 30 of 34 runs skipped at load 6) are starved. Without
     ``continuation`` every job is a chain of its own, from a simulation, in the same order."""
     groups: dict = {}
     for j in jobs:
@@ -502,7 +505,11 @@ def _chains(jobs: list[SolveJob], continuation: bool) -> list[list[SolveJob]]:
         for a, b in zip(g, g[1:]):
             b.source = a.key
         chains.append(g)
-    return sorted(chains, key=lambda c: (-max(j.T for j in c), c[0].role != "sweep", -sum(j.N for j in c)))
+    rank = {"sweep": 0, "oracle": 1, "model": 2}
+    chains.sort(key=lambda c: (max(j.T for j in c), rank[c[0].role], sum(j.N for j in c)))
+    costliest = max(range(len(chains)), key=lambda i: (max(j.T for j in chains[i]), chains[i][0].role == "sweep",
+                                                       sum(j.N for j in chains[i]), -i)) if chains else 0
+    return chains[costliest:costliest + 1] + chains[:costliest] + chains[costliest + 1:]
 
 
 def _warm_compile(recipe, ms: Setup, ps: Setup, cost: Cost, cases, model, plant) -> tuple[float, str]:
