@@ -14,6 +14,7 @@ only), ``acceptable_fraction``, ``skipped``, and ``replay.<box>.<case>.*``.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -502,7 +503,7 @@ def _chains(jobs: list[SolveJob], continuation: bool) -> list[list[SolveJob]]:
             g = sorted(g, key=lambda j: j.box != "trusted")
         else:
             g = sorted(g, key=lambda j: j.N)
-        for a, b in zip(g, g[1:]):
+        for a, b in itertools.pairwise(g):
             b.source = a.key
         chains.append(g)
     rank = {"sweep": 0, "oracle": 1, "model": 2}

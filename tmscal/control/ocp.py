@@ -847,7 +847,7 @@ class OCP:
             X[k0:] = np.where(np.isfinite(tailx), tailx, X[k0])
         return self.pack(X, U, clip=True)
 
-    def warm_start_from(self, res: "OCPResult", d=None) -> WarmStart:
+    def warm_start_from(self, res: OCPResult, d=None) -> WarmStart:
         """A primal-dual point from an optimum on another mesh or a shorter horizon (same bounds and
         scaling): the primal of :meth:`guess_from`; the continuity multipliers (a sampled costate,
         mesh-independent) interpolated at the node times; the bound and path multipliers (a density
