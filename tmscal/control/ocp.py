@@ -97,10 +97,12 @@ class Cost:
     terminal_s : float
         A tail of ``terminal_s`` seconds after the horizon, priced: the inputs held at their last
         value, the stage cost (tracking and energy) over the tail taken as ``terminal_s`` times its
-        value at the tail's midpoint state ``x_N + Φ·f(x_N, u_{N−1}, d_{N−1})``, with
-        ``Φ = ∫_0^{τ/2} e^{Js} ds`` (an exponential-Euler step over half the tail, ``J = ∂f/∂x`` at
-        the OCP's first substep point: the fast modes go to their quasi-steady state, the slow ones
-        move by ``(τ/2)·f``). For a receding-horizon controller whose horizon is short against the
+        value at the tail's midpoint state ``x_N + Φ·f(x_N, u_{N−1}, d_tail)``, with
+        ``Φ = ∫_0^{τ/2} e^{Js} ds`` (an exponential-Euler step over half the tail, ``J = ∂f/∂x``: the
+        fast modes go to their quasi-steady state, the slow ones move by ``(τ/2)·f``). ``Φ`` and
+        ``d_tail`` are NLP parameters (:meth:`OCP.tail_parameters`): by default ``J`` at the OCP's
+        first substep point and ``d_tail = d_{N−1}``; a receding-horizon controller passes them per
+        solve, linearised where its plan ends. For a controller whose horizon is short against the
         plant's slow modes (a battery's quarter of an hour): without it, a plan does not see what a
         state reached at the horizon's end is worth later. 0: none.
     """
@@ -473,6 +475,7 @@ class OCP:
         self.M = self.substep_choice.substeps
         self.tail = cost.terminal_s > 0
         self.tail_phi = self._tail_matrix(substep_points[0] if substep_points else None) if self.tail else None
+        self.n_tail = self.nx * self.nx + self.nd if self.tail else 0
         self.options = {**IPOPT_DEFAULTS, **(options or {})}
         self.warm_options = {**WARM_START_OPTIONS, **(warm_options or {})}
         self.track_w, self.track_idx, self.effort_w, self.move_w = cost_weights(cost, model)
@@ -484,25 +487,40 @@ class OCP:
         self._solvers: dict[bool, ca.Function] = {}
         self.build_s = time.perf_counter() - t0
 
-    def _tail_matrix(self, point) -> np.ndarray:
+    def _tail_matrix(self, point, *, strict: bool = True) -> np.ndarray | None:
         """``Φ = ∫_0^{τ/2} e^{Js} ds`` with ``J = ∂f/∂x`` at ``point = (label, x, u, d)`` (default the
-        bounds' midpoint), from the matrix exponential of ``[[J, I], [0, 0]]·τ/2``."""
+        bounds' midpoint), from the matrix exponential of ``[[J, I], [0, 0]]·τ/2``; shape (n_x, n_x).
+        Not finite: :class:`ConfigError` (``strict``) or None."""
         from scipy.linalg import expm
 
-        from tmscal.models.linearise import linearise
+        from tmscal.models.linearise import jacobian_function
 
         m, b = self.model, self.bounds
         if point is None:
             point = ("bounds midpoint", _mid(b.x_lo, b.x_hi, m.bounds("states")), 0.5 * (b.u_lo + b.u_hi), np.zeros(m.nd))
         _, x, u, d = point
-        J = linearise(m, x, u, d).A
+        J = np.asarray(jacobian_function(m)(x, u, d, m.p)[2], dtype=float)
         nx = m.nx
-        E = expm(np.block([[J, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (0.5 * self.cost.terminal_s))
+        with np.errstate(all="ignore"):
+            E = expm(np.block([[J, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (0.5 * self.cost.terminal_s))
         phi = E[:nx, nx:]
         if not np.all(np.isfinite(phi)):
+            if not strict:
+                return None
             raise ConfigError(f"OCP: the terminal tail's matrix is not finite at {point[0]} (an unstable mode over "
                               f"{self.cost.terminal_s:g} s?); use a shorter cost.terminal_s")
         return phi
+
+    def tail_parameters(self, x=None, u=None, d=None) -> np.ndarray | None:
+        """The tail's NLP parameters ``[vec(Φ); d_tail]`` (:attr:`Cost.terminal_s`), shape (n_x² + n_d,):
+        ``Φ`` linearised at ``(x, u, d)`` (the state, input and disturbance the plan ends with) and
+        ``d_tail = d``. None without a tail, or when ``Φ`` is not finite there (the caller keeps the
+        last good one)."""
+        if not self.tail:
+            return None
+        d = np.zeros(self.nd) if d is None else np.asarray(d, float).reshape(self.nd)
+        phi = self._tail_matrix(("plan end", np.asarray(x, float), np.asarray(u, float), d), strict=False)
+        return None if phi is None else np.r_[phi.T.ravel(), d]
 
     # scaling -------------------------------------------------------------------------------
     def _set_scaling(self) -> None:
@@ -529,8 +547,7 @@ class OCP:
         bound, weight and parameter set of a model)."""
         return np.concatenate([[self.dt, 1.0 / self.T], self.x_off, self.x_sc, self.u_off,
                                self.u_sc, self.y_off, self.y_sc, self.track_w, self.effort_w, self.s_u, self.model.p,
-                               self.energy_p, [self.cost.terminal_s] if self.tail else [],
-                               self.tail_phi.T.ravel() if self.tail else []])
+                               self.energy_p, [self.cost.terminal_s] if self.tail else []])
 
     def _interval_functions(self) -> dict:
         """Per-interval SX functions of ``v = [xs_k; us_k; xs_{k+1}]``, ``q = [d_k; r_k]`` and the
@@ -538,11 +555,12 @@ class OCP:
         m, nx, nu, nd, nyc, nr = self.model, self.nx, self.nu, self.nd, self.n_yc, self.n_r
         v = ca.SX.sym("v", 2 * nx + nu)
         q = ca.SX.sym("q", nd + nr + 1)
-        k = ca.SX.sym("k", len(self._constants()))
+        k = ca.SX.sym("k", len(self._constants()) + self.n_tail)  # the tail's [vec(Φ); d_tail] last: NLP parameters
         parts, i = {}, 0
         for name, n in (("dt", 1), ("invT", 1), ("x_off", nx), ("x_sc", nx), ("u_off", nu), ("u_sc", nu),
                         ("y_off", nyc), ("y_sc", nyc), ("w", nr), ("e", nu), ("s", nu), ("p", len(m.p)),
-                        ("price", len(self.energy_idx)), ("tau", int(self.tail)), ("phi", nx * nx if self.tail else 0)):
+                        ("price", len(self.energy_idx)), ("tau", int(self.tail)), ("phi", nx * nx if self.tail else 0),
+                        ("d_tail", nd if self.tail else 0)):
             parts[name], i = k[i : i + n], i + n
         xs, us, xn_s = v[:nx], v[nx : nx + nu], v[nx + nu :]
         x = parts["x_off"] + parts["x_sc"] * xs
@@ -566,8 +584,9 @@ class OCP:
         if self.energy_idx.size:
             L += parts["dt"] * ca.dot(parts["price"], y[self.energy_idx.tolist()])
         if self.tail:
-            x_mid = xn + ca.mtimes(ca.reshape(parts["phi"], nx, nx), m.f(xn, u, d, p))
-            y_mid = m.h(x_mid, u, d, p)
+            d_tail = parts["d_tail"]
+            x_mid = xn + ca.mtimes(ca.reshape(parts["phi"], nx, nx), m.f(xn, u, d_tail, p))
+            y_mid = m.h(x_mid, u, d_tail, p)
             ell = ca.dot(parts["w"], (y_mid[self.track_idx.tolist()] - r) ** 2)
             if self.energy_idx.size:
                 ell += ca.dot(parts["price"], y_mid[self.energy_idx.tolist()])
@@ -610,12 +629,14 @@ class OCP:
         self.n_w = N * nb + nx
         self.ng_k = nx + self.n_yc
         self.n_g = nx + N * self.ng_k
-        self.n_p = nx + N * nd + N * nr + nu
+        self.n_p = nx + N * nd + N * nr + nu + self.n_tail
         w = ca.MX.sym("w", self.n_w)
         P = ca.MX.sym("P", self.n_p)
         fns, self.compile_report = self._functions()
         self._fns = fns
         self._k = ca.DM(self._constants())
+        if self.tail:  # the constants, then the tail's parameters from P
+            self._k = ca.vertcat(self._k, P[self.n_p - self.n_tail :])
         V, Q = self._windows(w, P)
         G, L = fns["F"].map(N)(V, Q, self._k)
         x0 = P[:nx]
@@ -649,7 +670,7 @@ class OCP:
             return ca.MX(0)
         nb = nx + nu
         U = ca.reshape(w[: N * nb], nb, N)[nx:, :]
-        u_prev = P[self.n_p - nu :]
+        u_prev = P[self.n_p - self.n_tail - nu : self.n_p - self.n_tail]
         U0 = (u_prev - self.u_off) / self.u_sc
         dU = ca.horzcat(U[:, 0] - U0, U[:, 1:] - U[:, :-1]) if N > 1 else U[:, 0] - U0
         k = ca.DM(self.move_w * (self.u_sc / self.s_u) ** 2 / self.T)
@@ -723,10 +744,21 @@ class OCP:
         return self._solvers[warm]
 
     # solving -------------------------------------------------------------------------------
-    def parameters(self, x0, d, r, u_prev=None) -> np.ndarray:
-        """The NLP's parameter vector ``[x0; d_0 … d_{N−1}; r_0 … r_{N−1}; u_prev]``."""
+    def parameters(self, x0, d, r, u_prev=None, tail=None) -> np.ndarray:
+        """The NLP's parameter vector ``[x0; d_0 … d_{N−1}; r_0 … r_{N−1}; u_prev]``, then with a tail
+        its ``[vec(Φ); d_tail]`` (``tail``, :meth:`tail_parameters`; default :attr:`tail_phi` and ``d_{N−1}``)."""
         x0, d, r, u_prev = self._inputs(x0, d, r, u_prev)
-        return np.concatenate([x0, d.reshape(-1), r.reshape(-1), u_prev])
+        return np.concatenate([x0, d.reshape(-1), r.reshape(-1), u_prev, self._tail_vector(d, tail)])
+
+    def _tail_vector(self, d, tail) -> np.ndarray:
+        if not self.tail:
+            return np.zeros(0)
+        if tail is None:
+            return np.r_[self.tail_phi.T.ravel(), d[-1] if self.nd else np.zeros(0)]
+        tail = np.asarray(tail, dtype=float).reshape(-1)
+        if tail.shape != (self.n_tail,) or not np.all(np.isfinite(tail)):
+            raise ConfigError(f"OCP.solve: the tail's parameters must be {self.n_tail} finite numbers (vec(Φ), d_tail)")
+        return tail
 
     def _inputs(self, x0, d, r, u_prev):
         N = self.N
@@ -807,18 +839,19 @@ class OCP:
         return self.x_off + self.x_sc * Xs, self.u_off + self.u_sc * blocks[:, self.nx :]
 
     def solve(self, x0, d, r, u_prev=None, *, warm_start: WarmStart | None = None, guess=None,
-              guess_inputs=None) -> OCPResult:
+              guess_inputs=None, tail=None) -> OCPResult:
         """Solve for the initial state ``x0`` (n_x,), disturbances ``d`` (N, n_d) or (n_d,) held over
         each interval, references ``r`` (N, n_r) or (n_r,) at each interval's end, previous input
         ``u_prev`` (n_u,).
 
         The initial point: ``warm_start`` (primal and dual), else ``guess`` (a ``w``), else a
         simulation with ``guess_inputs`` (default ``u_prev``, else the inputs' midpoints) held.
+        ``tail``: the tail's parameters (:meth:`tail_parameters`; default :attr:`tail_phi` and ``d_{N−1}``).
         IPOPT's failures are results, never exceptions.
         """
         t0 = time.perf_counter()
         x0, d, r, u_prev = self._inputs(x0, d, r, u_prev)
-        P = self.parameters(x0, d, r, u_prev)
+        P = self.parameters(x0, d, r, u_prev, tail)
         lbw, ubw, lbg, ubg, relaxed = self.bounds_for(x0, u_prev, d[0] if self.nd else np.zeros(0))
         args = {"p": P, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
         warm = warm_start is not None
@@ -831,11 +864,11 @@ class OCP:
         solver = self.solver(warm)
         sol = solver(**args)
         stats = solver.stats()
-        res = self._result(sol, stats, x0, d, r, u_prev, warm, time.perf_counter() - t0)
+        res = self._result(sol, stats, x0, d, r, u_prev, warm, time.perf_counter() - t0, P[self.n_p - self.n_tail :])
         res.relaxed = relaxed
         return res
 
-    def _result(self, sol, stats, x0, d, r, u_prev, warm, wall) -> OCPResult:
+    def _result(self, sol, stats, x0, d, r, u_prev, warm, wall, tail=None) -> OCPResult:
         status = str(stats.get("return_status", "unknown"))
         w = np.asarray(sol["x"]).reshape(-1)
         lam_g = np.asarray(sol["lam_g"]).reshape(-1)
@@ -852,9 +885,9 @@ class OCP:
         cont = g[self.nx :].reshape(self.N, self.ng_k)[:, : self.nx] * self.x_sc
         y_tail = None
         if ok and self.tail:
-            dN = d[-1] if self.nd else np.zeros(0)
-            x_mid = X[-1] + self.tail_phi @ self.model.rhs(X[-1], U[-1], dN)
-            y_tail = self.model.output(x_mid, U[-1], dN)
+            phi, d_tail = tail[: self.nx**2].reshape(self.nx, self.nx).T, tail[self.nx**2 :]
+            x_mid = X[-1] + phi @ self.model.rhs(X[-1], U[-1], d_tail)
+            y_tail = self.model.output(x_mid, U[-1], d_tail)
         terms = evaluate_cost(self.cost, self.model, self.dt, Y[1:, self.track_idx], U, r, u_prev, self.s_u,
                               Y[1:, self.energy_idx], y_tail) if ok else \
             {"tracking": math.nan, "effort": math.nan, "moves": math.nan, "energy": math.nan, "terminal": math.nan,
