@@ -125,3 +125,62 @@ def test_a_failed_ipopt_solve_lets_the_shifted_plan_act_and_the_loop_goes_on():
     assert res.tally.counts["Maximum_Iterations_Exceeded"] == 1 and res.tally.failures == [(2.0, "Maximum_Iterations_Exceeded")]
     assert res.tally.counts["Solve_Succeeded"] == 9
     assert ctrl.info()["mode_solves"]["di"] == {"Solve_Succeeded": 9, "Maximum_Iterations_Exceeded": 1}
+
+
+def cubic_lag(a=0.2, b=0.05):
+    """x' = −a·x − b·x³ + u, y = x (and a disturbance d that only the output sees, y_d = d): ∂f/∂x = −a − 3b·x²
+    depends on the state, so a tail linearised at the start differs from one where the plan ends."""
+    x, u, d, p = ca.SX.sym("x", 1), ca.SX.sym("u", 1), ca.SX.sym("d", 1), ca.SX.sym("p", 0)
+    return Model.from_expressions(
+        "cubic", x=x, u=u, d=d, p=p, xdot=-a * x[0] - b * x[0] ** 3 + u[0], y=ca.vertcat(x[0], d[0]),
+        states=(Signal("x", "1", -50, 50),), inputs=(Signal("u", "1", -20, 20),), disturbances=(Signal("d", "1"),),
+        outputs=(Signal("x", "1"), Signal("y_d", "1")), params=(), p_value=[])
+
+
+def phi_by_hand(J, tau):
+    """∫_0^{τ/2} e^{Js} ds of a scalar J."""
+    return (np.exp(J * tau / 2) - 1) / J
+
+
+def test_tail_relinearised_where_the_plan_ends_against_the_hand_computed_phi():
+    from tmscal.control.ocp import OCP, Bounds, Cost
+
+    a, b, tau, N, dt = 0.2, 0.05, 40.0, 8, 0.5
+    m = cubic_lag(a, b)
+    ocp = OCP(m, horizon=N * dt, intervals=N, cost=Cost(track={"x": 1.0}, terminal_s=tau), bounds=Bounds.of_model(m),
+              substep_points=[("start", np.array([0.0]), np.array([0.0]), np.array([0.0]))])
+    assert ocp.tail_phi[0, 0] == pytest.approx(phi_by_hand(-a, tau), rel=1e-10)  # built at x = 0
+    for x in (1.0, 2.5):
+        tail = ocp.tail_parameters(np.array([x]), np.array([0.3]), np.array([0.7]))
+        assert tail[0] == pytest.approx(phi_by_hand(-a - 3 * b * x**2, tau), rel=1e-10)
+        assert tail[1] == 0.7
+    # the NLP prices the tail with the Φ it is given, not the one it was built with
+    tail = ocp.tail_parameters(np.array([2.5]), np.array([0.0]), np.array([0.0]))
+    res = ocp.solve([3.0], np.zeros((N, 1)), np.full((N, 1), 1.0), [0.0], tail=tail)
+    assert res.status == "Solve_Succeeded"
+    xN, uN = res.x[-1, 0], res.u[-1, 0]
+    x_mid = xN + tail[0] * (-a * xN - b * xN**3 + uN)
+    assert res.cost_terms["terminal"] == pytest.approx(tau * (x_mid - 1.0) ** 2, rel=1e-9)
+    assert float(ocp._f_fn(res.w, ocp.parameters([3.0], np.zeros((N, 1)), np.full((N, 1), 1.0), [0.0], tail))) * ocp.T \
+        == pytest.approx(res.objective, rel=1e-8)
+    default = ocp.solve([3.0], np.zeros((N, 1)), np.full((N, 1), 1.0), [0.0])
+    assert abs(default.objective - res.objective) > 1e-3 * res.objective  # a different Φ, a different problem
+
+
+def test_nmpc_passes_the_tail_linearised_at_its_plan_end_with_the_previewed_disturbance():
+    a, b, tau, N, dt = 0.2, 0.05, 40.0, 8, 0.5
+    m = cubic_lag(a, b)
+    x0 = 1.5
+    u_eq = a * x0 + b * x0**3  # the held previous input keeps x0: the first solve's guess ends where it starts
+    ctrl = NMPC(Objective({"x": 1.0}), horizon_s=N * dt, intervals=N, move_weight=0.5, terminal_s=tau,
+                tail_relinearise=True, tail_disturbance="rms", estimator="plant", jit=False)
+    ctrl.reset(m, dt, np.array([u_eq]), LoopSignals.of_plant(m, ["x"]))
+    d_prev = np.linspace(-1.0, 2.0, N + 1)[:, None]
+    obs = Observation(0, 0.0, m.output([x0], [u_eq], [d_prev[0, 0]]), d_prev[0], np.array([1.0]), d_prev,
+                      np.ones((N + 1, 1)), np.array([x0]))
+    ctrl.start(obs)
+    assert ctrl.step(obs).result.status == "Solve_Succeeded"
+    phi, d_tail = ctrl.tail_[0]
+    assert phi == pytest.approx(phi_by_hand(-a - 3 * b * x0**2, tau), rel=1e-9)
+    assert d_tail == pytest.approx(np.sqrt(np.mean(d_prev[:N, 0] ** 2)), rel=1e-12)  # the horizon's rms, sign of its mean
+    assert ctrl.info()["tail_failed"] == 0

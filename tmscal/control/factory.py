@@ -185,6 +185,8 @@ class NMPCSpec(PredictiveSpec):
     horizon_s: float = Field(default=120.0, gt=0)
     intervals: int = Field(default=120, ge=1)
     terminal_s: float = Field(default=0.0, ge=0)
+    tail_relinearise: bool = False
+    tail_disturbance: Literal["last", "mean", "rms"] = "last"
     substeps: int | None = Field(default=None, ge=1)
     ipopt: dict = Field(default_factory=dict)
     ipopt_warm: dict = Field(default_factory=dict)
@@ -243,6 +245,7 @@ def _nmpc(name, spec: NMPCSpec, objective, modes):
     from tmscal.control.nmpc import NMPC
 
     c = NMPC(objective, spec.horizon_s, spec.intervals, modes, move_weight=spec.move_weight, terminal_s=spec.terminal_s,
+             tail_relinearise=spec.tail_relinearise, tail_disturbance=spec.tail_disturbance,
              limits=spec.limits, substeps=spec.substeps, ipopt=spec.ipopt, ipopt_warm=spec.ipopt_warm, rti=spec.rti,
              rti_iterations=spec.rti_iterations, jit=spec.jit, **_common(spec))
     c.name = name

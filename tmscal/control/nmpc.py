@@ -61,6 +61,9 @@ IPOPT's adaptive μ from 1e-4 took 7 and the cold start 15; a tolerance of 1e-5 
 iterations is a failure: its fallback acts."""
 
 
+TAIL_DISTURBANCES = ("last", "mean", "rms")
+
+
 class NMPC(PredictiveController):
     """Nonlinear MPC by multiple shooting (see the module docstring).
 
@@ -77,6 +80,13 @@ class NMPC(PredictiveController):
         per input name).
     terminal_s : float
         Tail T_tail after the horizon, s (0: none; see the module docstring).
+    tail_relinearise : bool
+        Linearise the tail's ``Φ`` at every solve where the warm start's plan ends (``x_N``,
+        ``u_{N−1}``, ``d_tail``) instead of once at the first state (see the module docstring).
+    tail_disturbance : {"last", "mean", "rms"}
+        The disturbance held over the tail, from the horizon's preview: its last sample, its mean,
+        or its root mean square with the mean's sign (what keeps the mean of a term quadratic in
+        it, a Joule heat ``I²R``, over the horizon).
     limits : dict, optional
         ``{name: (lo, hi)}`` on model states (bounds) or outputs (path constraints), ``None`` for no
         bound on a side.
@@ -98,7 +108,8 @@ class NMPC(PredictiveController):
     name = "nmpc"
 
     def __init__(self, objective: Objective, horizon_s: float, intervals: int, modes: list[Mode] | None = None, *,
-                 move_weight=1.0, terminal_s: float = 0.0, limits: dict | None = None,
+                 move_weight=1.0, terminal_s: float = 0.0, tail_relinearise: bool = False,
+                 tail_disturbance: str = "last", limits: dict | None = None,
                  substeps: int | None = None, ipopt: dict | None = None, ipopt_warm: dict | None = None,
                  rti: bool = False, rti_iterations: int = 3,
                  jit="auto", preview: bool = True, estimator: str = "measured", estimator_options: dict | None = None,
@@ -110,6 +121,10 @@ class NMPC(PredictiveController):
         self.intervals = int(intervals)
         self.move_weight = move_weight
         self.terminal_s = float(terminal_s)
+        self.tail_relinearise = bool(tail_relinearise)
+        if tail_disturbance not in TAIL_DISTURBANCES:
+            raise ConfigError(f"{name or self.name}: tail_disturbance must be one of {TAIL_DISTURBANCES}, got {tail_disturbance!r}")
+        self.tail_disturbance = tail_disturbance
         self.limits = dict(limits or {})
         self.substeps = substeps
         self.ipopt = dict(ipopt or {})
@@ -131,7 +146,8 @@ class NMPC(PredictiveController):
         self.horizon_steps = self.intervals * self.per_interval_
         self.h_ = h
         self.jit_ = compiler() is not None if self.jit == "auto" else bool(self.jit)
-        self.ocps_, self.warm_, self.build_s_, self.rollouts_ = {}, {}, {}, {}
+        self.ocps_, self.warm_, self.build_s_, self.rollouts_, self.tail_ = {}, {}, {}, {}, {}
+        self.tail_failed_ = 0
         super().reset(model, dt, u0, signals)
 
     def prepare(self, index, mode):
@@ -197,13 +213,39 @@ class NMPC(PredictiveController):
                 start = rolled  # primal and dual: the last sample's optimum, one interval on
             else:
                 guess = rolled.w  # a mode not solved for a while: its multipliers are stale, its plan a good guess
+        elif ocp.tail and self.tail_relinearise:
+            guess = ocp.guess(x0, d_int, np.clip(u_prev, ocp.bounds.u_lo, ocp.bounds.u_hi))
+        tail = self._tail(index, start.w if start is not None else guess, d[: self.horizon_steps])
         res = ocp.solve(x0, d_int, r_int, u_prev, warm_start=start, guess=guess,
-                        guess_inputs=np.clip(u_prev, ocp.bounds.u_lo, ocp.bounds.u_hi))
+                        guess_inputs=np.clip(u_prev, ocp.bounds.u_lo, ocp.bounds.u_hi), tail=tail)
         if not res.success or not np.all(np.isfinite(res.u)):
             return np.zeros((0, len(u_prev))), math.inf, SolveResult(False, res.status, res.iterations, res.wall_s, res.message)
         self.warm_[index] = (res.warm_start(), k)
         plan = np.repeat(res.u, per, axis=0)
         return plan, float(res.objective), SolveResult(True, res.status, res.iterations, res.wall_s)
+
+    def _tail(self, index, w, d) -> np.ndarray | None:
+        """The tail's parameters for this solve (:meth:`~tmscal.control.ocp.OCP.tail_parameters`):
+        ``Φ`` at the end of the initial point's plan ``w``, the disturbance held over the tail from
+        the preview ``d`` (H, n_d). None (the OCP's default) without re-linearisation; the last good
+        one when ``Φ`` is not finite there (counted in ``tail_failed``)."""
+        ocp = self.ocps_[index]
+        if not (ocp.tail and self.tail_relinearise):
+            return None
+        d = np.asarray(d, float)
+        if self.tail_disturbance == "last" or not len(d):
+            d_tail = d[-1] if len(d) else np.zeros(ocp.nd)
+        elif self.tail_disturbance == "mean":
+            d_tail = d.mean(axis=0)
+        else:
+            d_tail = np.sign(d.mean(axis=0)) * np.sqrt(np.mean(d**2, axis=0))
+        X, U = ocp.unpack(w)
+        tail = ocp.tail_parameters(X[-1], U[-1], d_tail)
+        if tail is None:
+            self.tail_failed_ += 1
+            return self.tail_.get(index)
+        self.tail_[index] = tail
+        return tail
 
     def _rolled(self, index, ws: WarmStart, x0, d_int) -> WarmStart:
         """``ws`` with its states re-simulated from ``x0`` under its (shifted) inputs: the shift leaves the
@@ -233,6 +275,9 @@ class NMPC(PredictiveController):
             "interval_s": getattr(self, "h_", None),
             "move_weight": self.move_weight,
             "terminal_s": self.terminal_s,
+            "tail_relinearise": self.tail_relinearise,
+            "tail_disturbance": self.tail_disturbance,
+            "tail_failed": getattr(self, "tail_failed_", 0),
             "limits": {k: list(v) for k, v in self.limits.items()},
             "jit": getattr(self, "jit_", None),
             "ocp": {modes[i].name: o.describe() for i, o in ocps.items()},
