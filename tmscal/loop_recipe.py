@@ -455,6 +455,9 @@ def outcome(job: LoopJob, recipe: ClosedLoopRecipe, plant: Model, cycle: Cycle, 
         first = ", ".join(f"{s} at t = {t:g} s" for t, s in tally.failures[:3])
         warnings.append(("solver_failures", f"{job.controller} on {job.condition}: {tally.n_failed} of {n} steps failed "
                          f"({first}{', ...' if tally.n_failed > 3 else ''}); the previous plan, shifted, acted there", True))
+    if info.get("tail_failed"):
+        warnings.append(("tail_not_relinearised", f"{job.controller} on {job.condition}: the tail's Φ was not finite at the "
+                         f"plan's end in {info['tail_failed']} solves; the last finite one priced the tail there", False))
     failed_modes = {mname: {s: c for s, c in counts.items() if s not in _SUCCESS} for mname, counts in info.get("mode_solves", {}).items()}
     failed_modes = {k: v for k, v in failed_modes.items() if v}
     if failed_modes:

@@ -16,6 +16,11 @@ d_{N−1})``, ``Φ = ∫_0^{T_tail/2} e^{Js} ds`` (:attr:`tmscal.control.ocp.Cos
 of minutes is short against a battery's time constant of a quarter of an hour, and without it the
 plan does not see what cooling now is worth later (a tail on the last error alone, tried first,
 left the plan never starting the chiller: within two minutes the battery barely responds).
+``J`` (and the disturbance ``d_tail`` held over the tail) are NLP parameters: with
+``tail_relinearise`` they are taken at every solve where the warm start's plan ends, since a ``Φ``
+linearised once at the loop's first state extrapolates the plan's end state from the wrong
+operating point (on the BEV's identified radiator model it promised the set point within the
+tail, so the chiller mode never won a mode check).
 
 The OCP is built once per mode on the first sample (CasADi functions, compiled to C and cached
 on disk when a compiler is there), with ``x̂``, the previous input and the disturbance and
