@@ -234,3 +234,24 @@ def test_rk4_with_the_plant_substeps_matches_cvodes():
     assert np.max(np.abs(rk4.y[:, :8] - ref.y[:, :8])) < 1e-3  # K, a hundredth of the thermocouple noise
     assert np.max(np.abs(rk4.y[:, 8:16] / ref.y[:, 8:16] - 1)) < 1e-3
     assert bev.fastest_eigenvalue(model) == pytest.approx(1 / 1.2, rel=1e-6)  # the ED pump lag
+
+
+def test_chiller_smoothing_rounds_only_the_kink_of_the_prediction_model():
+    exact, smooth = bev.bev_model(), bev.bev_model(chiller_smoothing_W=100.0)
+    k = exact.output_names.index("Pel_chil")
+
+    def pel(model, T2, T3):  # the battery node T_2 feeds the chiller; V2 = 1: all the battery flow through it
+        x = np.r_[30.0, T2, T3, np.full(5, 30.0), 0.5, 1.0, 0.0, 3000.0, 3000.0]
+        return model.output(x, x[8:], [30.0, 0.0, 0.0, 0.0])[k]
+
+    # T_evap = -12 + 0.5·30 = 3 degC: a coolant at 30 degC gives kilowatts, one at 3 degC none
+    hot, off = pel(exact, 30.0, 30.0), pel(exact, 3.0, 3.0)
+    assert hot > 1.0 and off == 0.0
+    assert pel(smooth, 30.0, 30.0) == pytest.approx(hot, rel=1e-4)  # ε²/(4Q) of heat at Q of kW
+    cop = bev.chiller_cop(3.0, 30.0)
+    assert pel(smooth, 3.0, 3.0) == pytest.approx(0.5 * 100.0 / 1000.0 / cop, rel=1e-9)  # ε/2 of heat at Q = 0
+    assert smooth.meta["chiller_smoothing_W"] == 100.0 and "chiller_smoothing_W" not in exact.meta
+    np.testing.assert_array_equal(exact.rhs(np.r_[np.full(8, 30.0), 0.5, 1.0, 0.0, 3e3, 3e3], [0.5, 1, 0, 3e3, 3e3], [30, 0, 0, 0]),
+                                  smooth.rhs(np.r_[np.full(8, 30.0), 0.5, 1.0, 0.0, 3e3, 3e3], [0.5, 1, 0, 3e3, 3e3], [30, 0, 0, 0]))
+    with pytest.raises(Exception, match="chiller_smoothing_W"):
+        bev.bev_model(chiller_smoothing_W=-1.0)

@@ -137,3 +137,16 @@ def test_plant_reference_and_a_box_widened():
     assert res.model.p[list(res.model.params).index(next(s for s in res.model.params if s.name == "UA_cpl"))] == 420.0
     b = Box({"T": 10.0}, {"T": 30.0}).widened(0.05)
     assert b.get("T") == (9.0, 31.0) and b.get("nope") is None
+
+
+def test_plant_options_reach_the_builder_and_apply_to_plants_only():
+    from tmscal.models.reference import ModelRef, resolve_model
+
+    r = resolve_model(ModelRef(plant="bev", options={"chiller_smoothing_W": 100.0}))
+    assert r.model.meta["chiller_smoothing_W"] == 100.0 and r.provenance["options"] == {"chiller_smoothing_W": 100.0}
+    with pytest.raises(ValueError, match="model.options applies to model.plant only"):
+        ModelRef(run="bev-sindy", options={"chiller_smoothing_W": 100.0})
+    from tmscal.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="does not take the options"):
+        resolve_model(ModelRef(plant="bev", options={"smoothing": 1.0}))

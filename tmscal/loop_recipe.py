@@ -299,8 +299,8 @@ def build_modes(ms: factory.ModelSpec, plant: Model, *, out_root="reports", stor
     setup = ModelSetup([])
     u_lo_p, u_hi_p = plant.bounds("inputs")
     for conf in configs:
-        ref = ModelRef(run=ms.run, artifact=ms.artifact, plant=ms.plant, params=ms.params, configuration=conf,
-                       commands=ms.commands)
+        ref = ModelRef(run=ms.run, artifact=ms.artifact, plant=ms.plant, params=ms.params, options=ms.options,
+                       configuration=conf, commands=ms.commands)
         res = resolve_model(ref, out_root=out_root, store=store)
         m = with_outputs(res.model, {k: (v.expr, v.unit) for k, v in ms.derived.items()})
         missing = [n for n in m.input_names if n not in plant.input_names]

@@ -47,6 +47,7 @@ class ModelSpec(Section):
     artifact: str | None = None
     plant: str | None = None
     params: dict[str, float] = Field(default_factory=dict)
+    options: dict[str, float | str] = Field(default_factory=dict)
     configuration: str | list[str] | None = None
     commands: bool = True
     derived: dict[str, DerivedOutput] = Field(default_factory=dict)

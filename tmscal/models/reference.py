@@ -47,6 +47,8 @@ class ModelRef(Section):
     artifact: str | None = Field(default=None, description="a model artifact: tmscal.model or tmscal.sindy-model JSON")
     plant: str | None = Field(default=None, description="a plant's own equations (tmscal.plants.registry)")
     params: dict[str, float] = Field(default_factory=dict, description="plant parameters overriding the nominal ones")
+    options: dict[str, float | str] = Field(default_factory=dict, description="a plant builder's options (e.g. the bev "
+                                                                             "plant's chiller_smoothing_W for a prediction model)")
     configuration: str | None = Field(default=None, description="which of a run's per-configuration models")
     candidate: str | None = Field(default=None, description="a run's candidate other than the selected one "
                                                             "('global', 'per_configuration', 'switched')")
@@ -59,6 +61,8 @@ class ModelRef(Section):
             raise ValueError(f"give exactly one of model.run, model.artifact, model.plant (got {given or 'none'})")
         if self.params and self.plant is None:
             raise ValueError("model.params applies to model.plant only")
+        if self.options and self.plant is None:
+            raise ValueError("model.options applies to model.plant only")
         if self.configuration is not None and self.plant is not None:
             raise ValueError("model.configuration applies to identified models (run or artifact), not to a plant")
         if self.candidate is not None and self.run is None:
@@ -67,7 +71,8 @@ class ModelRef(Section):
 
     def describe(self) -> str:
         if self.plant is not None:
-            return f"plant {self.plant!r}" + (f" with {len(self.params)} parameters overridden" if self.params else "")
+            return (f"plant {self.plant!r}" + (f" with {len(self.params)} parameters overridden" if self.params else "")
+                    + (f", options {dict(self.options)}" if self.options else ""))
         what = f"run {self.run!r}" if self.run is not None else f"artifact {self.artifact}"
         what += f", candidate {self.candidate!r}" if self.candidate else ""
         return what + (f", configuration {self.configuration!r}" if self.configuration else "")
@@ -209,8 +214,9 @@ def resolve_model(ref: ModelRef, *, out_root: str | os.PathLike = "reports", sto
     if ref.plant is not None:
         from tmscal.plants.registry import plant_model
 
-        model = plant_model(ref.plant, ref.params or None)
-        return ResolvedModel(model, ref, "plant", provenance={"source": "plant", "plant": ref.plant, "params": dict(ref.params)},
+        model = plant_model(ref.plant, ref.params or None, dict(ref.options) or None)
+        return ResolvedModel(model, ref, "plant", provenance={"source": "plant", "plant": ref.plant, "params": dict(ref.params),
+                                                              "options": dict(ref.options)},
                              notes=[f"the plant's own equations ({ref.plant}): trusted over the plant's whole box"])
     if ref.run is not None:
         run_dir = find_run(ref.run, out_root)

@@ -54,11 +54,13 @@ made much faster than the sample step.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from tmscal.errors import ConfigError
 from tmscal.models.protocol import Model, Signal, signals
 from tmscal.plants import coolant
 from tmscal.plants import components as C
@@ -239,8 +241,9 @@ def _mix(a: _Stream, share_a, b: _Stream) -> _Stream:
     return _Stream(a.mdot, share_a * a.h + (1 - share_a) * b.h, (ca_ * a.T + cb * b.T) / (ca_ + cb))
 
 
-def _equations(x, u, d, p):
-    """Symbolic ``xdot``, logged outputs and heat flows of the plant."""
+def _equations(x, u, d, p, smoothing_W: float = 0.0):
+    """Symbolic ``xdot``, logged outputs and heat flows of the plant (``smoothing_W``: see
+    :func:`bev_model`)."""
     P = {k: p[i] for i, k in enumerate(PARAM_NAMES)}
     T1, T2, T3, T4, T5, T6, T7, T8 = (x[i] for i in range(8))
     V1, V2, V3, nE, nB = (x[8 + i] for i in range(5))
@@ -286,7 +289,10 @@ def _equations(x, u, d, p):
     chil = _Stream.from_node(s2 * mdot_B, T2)
     T_evap = P["Tevap_0"] + P["Tevap_amb"] * T_amb
     Q_chil = C.chiller_heat(chil.C, P["UA_chil"], T2, T_evap)
-    pel_chil = ca.fmax(Q_chil, 0.0) / 1000.0 / chiller_cop(T_evap, T_amb)
+    # the compressor runs only on heat taken from the coolant; a prediction model may round the
+    # kink of max(Q, 0), which stalls IPOPT where the chiller is off (chiller_smoothing_W)
+    Q_pos = ca.fmax(Q_chil, 0.0) if not smoothing_W else 0.5 * (Q_chil + ca.sqrt(Q_chil ** 2 + smoothing_W ** 2))
+    pel_chil = Q_pos / 1000.0 / chiller_cop(T_evap, T_amb)
     pump_B = _mix(_Stream.from_node(mdot_B, T3), s2, _Stream.from_node(mdot_B, T2))
 
     # coupling exchanger: share s3 of the ED flow (hot side) against the whole battery flow
@@ -357,19 +363,21 @@ def _signals():
     return states, inputs, disturbances, outputs, params
 
 
-@lru_cache(maxsize=2)
-def _functions(energy: bool):
+@lru_cache(maxsize=4)
+def _functions(energy: bool, smoothing_W: float = 0.0):
     x = ca.SX.sym("x", 13 + (len(HEAT_TERMS) if energy else 0))
     u, d, p = ca.SX.sym("u", 5), ca.SX.sym("d", 4), ca.SX.sym("p", len(PARAM_NAMES))
-    xdot, y, stored, heat = _equations(x, u, d, p)
+    xdot, y, stored, heat = _equations(x, u, d, p, smoothing_W)
     if energy:
         xdot = ca.vertcat(xdot, *(heat[k] / 1000.0 for k in HEAT_TERMS))
         y = ca.vertcat(y, stored / 1000.0, heat["Q_cpl"] / 1000.0)
     return x, u, d, p, xdot, y
 
 
-def _model(params: dict | None, energy: bool) -> Model:
-    x, u, d, p, xdot, y = _functions(energy)
+def _model(params: dict | None, energy: bool, smoothing_W: float = 0.0) -> Model:
+    if not (math.isfinite(smoothing_W) and smoothing_W >= 0):
+        raise ConfigError(f"bev plant: chiller_smoothing_W = {smoothing_W!r}: expected a finite number >= 0 (W)")
+    x, u, d, p, xdot, y = _functions(energy, float(smoothing_W))
     states, inputs, disturbances, outputs, par = _signals()
     name = "bev"
     if energy:
@@ -388,17 +396,24 @@ def _model(params: dict | None, energy: bool) -> Model:
             "integrator_reason": "actuator lags (1.2-3 s) are the fastest modes next to thermal masses of minutes; "
             "hydraulics are algebraic, so fixed-step RK4 with a few sub-steps per 1 s sample is stable and accurate",
             "actuator_states": {"V1_pos": "V1", "V2_pos": "V2", "V3_pos": "V3", "n_ED": "P_ED", "n_Bat": "P_Bat"},
+            **({"chiller_smoothing_W": float(smoothing_W)} if smoothing_W else {}),
         },
     )
 
 
-def bev_model(params: dict | None = None) -> Model:
+def bev_model(params: dict | None = None, chiller_smoothing_W: float = 0.0) -> Model:
     """The BEV TMS plant as a :class:`~tmscal.models.protocol.Model`.
 
     Parameters
     ----------
     params : dict, optional
         Parameter values by name overriding the nominal ones (:data:`PLANT`).
+    chiller_smoothing_W : float, optional
+        0 (the plant): ``Pel_chil`` from ``max(Q_chil, 0)``. A prediction model (the oracle's,
+        ``[model] options = { chiller_smoothing_W = 100 }``) may take ``½(Q + √(Q² + ε²))``
+        instead, within ε/2 of it (ε = 100 W: 50 W of heat, about 15 W electrical, at Q = 0),
+        because the kink stalls IPOPT: the oracle's first hot solve hit 3000 iterations
+        (``Maximum_Iterations_Exceeded``) with it and converged in 60 without.
 
     Returns
     -------
@@ -410,7 +425,7 @@ def bev_model(params: dict | None = None) -> Model:
         compressor power, kW: :func:`chiller_cop`). The CasADi functions are shared by every call; only ``p``
         differs.
     """
-    return _model(params, energy=False)
+    return _model(params, energy=False, smoothing_W=chiller_smoothing_W)
 
 
 def bev_energy_model(params: dict | None = None) -> Model:
