@@ -124,6 +124,31 @@ def test_report_renders_cleanly(tree):
     assert page.n_svg >= 4 and "Replay on the plant" in page.text and "Solve_Succeeded" in page.text
 
 
+def test_the_replay_replays_the_mesh_it_is_given(tree):
+    code, s = assess(tree, "replay.intervals=20")
+    m = s["metrics"]
+    assert code == 0 and s["status"] == "ok", s["message"]
+    for box in ("trusted", "plant"):
+        for case in ("hot", "cold"):
+            row = m["replay"][box][case]
+            assert (row["horizon_s"], row["intervals"], row["dt_s"]) == (40.0, 20, 2.0), (box, case)
+            assert row["ratio"] == pytest.approx(1.0, abs=1e-5), (box, case)
+    # the sweep's T = 40 s, N = 20 run is the trusted box's model optimum, not solved again
+    assert m["replay"]["trusted"]["hot"]["model_key"] == "40_20_hot"
+    assert m["replay"]["plant"]["hot"]["model_key"] == "model:plant:hot"
+
+
+@pytest.mark.parametrize("value", ["0", "-900", "900.5", "900.0", "true", '"900"'])
+def test_a_replay_mesh_that_is_no_whole_number_of_intervals_exits_2(tree, capsys, value):
+    root, recipe = tree
+    latest = (root / "reports" / "tm-ocp" / "latest").resolve()
+    code = run(["assess-ocp", str(recipe), "--out", str(root / "reports"), "--store", str(root / "store"), "--quiet",
+                "--set", f"replay.intervals={value}"])
+    err = capsys.readouterr().err
+    assert code == 2 and "replay.intervals" in err and "an integer >= 1" in err, err
+    assert (root / "reports" / "tm-ocp" / "latest").resolve() == latest  # no run was made
+
+
 def test_runs_beyond_the_budget_are_skipped_counted_and_warned(tree):
     code, s = assess(tree, "sweep.budget_s=1e-9")
     m = s["metrics"]

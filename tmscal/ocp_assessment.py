@@ -9,7 +9,8 @@ the plant's own equations under the same bounds), under the trusted box and the 
 
 Metrics (``summary.json``): ``runs.<T>_<N>_<case>.{status, iterations, solve_s, objective,
 input_std_frac, T_bat_end, T_bat_end_constant_inputs}``, ``solved_fraction`` (``Solve_Succeeded``
-only), ``acceptable_fraction``, ``skipped``, and ``replay.<box>.<case>.*``.
+only), ``acceptable_fraction``, ``skipped``, and ``replay.<box>.<case>.*`` (with the replayed mesh's
+``horizon_s``, ``intervals``, ``dt_s``: ``[replay] intervals``).
 """
 
 from __future__ import annotations
@@ -88,8 +89,18 @@ class SweepSpec(Section):
 class ReplaySpec(Section):
     enabled: bool = True
     horizon: float = Field(default=1800.0, gt=0)
-    intervals: int = Field(default=1800, ge=1)
+    intervals: int = Field(default=1800, description="the replayed mesh: N of the model's optimum and of the oracle's "
+                                                     "solves (a sweep run of that T and N is reused, not solved again)")
     full_box: bool = Field(default=True, description="also under the plant's full box")
+
+    @field_validator("intervals", mode="before")
+    @classmethod
+    def _whole(cls, v):
+        # before pydantic's int coercion, which takes true as 1, "900" and 900.0 as 900
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{v!r} is not a number of intervals: give an integer >= 1 (the replayed mesh, "
+                             "Δt = horizon / intervals: e.g. 900 for 2 s intervals over 1800 s)")
+        return v
 
 
 class SolverSpec(Section):
@@ -570,7 +581,8 @@ def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T
     r = np.repeat(np.array(list(a.reference.values()))[None, :], N, 0)
     idx = [plant.output_names.index(n) for n in cost.track]
 
-    row = {"model_status": mo.status, "oracle_status": oo.status, "model_key": mo.key, "oracle_key": oo.key}
+    row = {"model_status": mo.status, "oracle_status": oo.status, "model_key": mo.key, "oracle_key": oo.key,
+           "horizon_s": T, "intervals": N, "dt_s": dt}
     full = a.plant_setup.bounds["plant"]
     s = cost.input_scale(plant, full.u_lo, full.u_hi)
 

@@ -54,7 +54,8 @@ def _summary(doc, a: Assessment, m: dict) -> None:
                      f"initial values in {m['nearer_than_constant_fraction']:.0%} of them (the thesis's inputs were constant).")
     for box, rows in (a.replay or {}).items():
         parts = [f"{c} {_fmt(row.get('ratio'), '.3f')}" for c, row in rows.items()]
-        lines.append(f"Replay on the plant, {box} box: the model's T = {r.replay.horizon:g} s optimum costs " + ", ".join(parts)
+        lines.append(f"Replay on the plant, {box} box: the model's T = {r.replay.horizon:g} s, N = {r.replay.intervals} "
+                     f"(Δt = {r.replay.horizon / r.replay.intervals:g} s) optimum costs " + ", ".join(parts)
                      + " × the oracle's (the OCP on the plant's own equations under the same box).")
     s = doc.section("Summary", *lines)
     rows = [["Solve_Succeeded for every run", f"{m['solved_fraction']:.0%}", m["solved_fraction"] == 1.0]]
@@ -205,8 +206,9 @@ def _replay(doc, a: Assessment, m: dict) -> None:
     track0 = list(a.cost.track)[0]
     s = doc.section(
         "Replay on the plant",
-        f"Is the model good enough to plan with? Its T = {r.horizon:g} s, N = {r.intervals} optimum, replayed open loop on the "
-        "plant, against the oracle: the same OCP on the plant's own equations under the same box. Ratio = the replay's cost / "
+        f"Is the model good enough to plan with? Its T = {r.horizon:g} s, N = {r.intervals} (Δt = {r.horizon / r.intervals:g} s, "
+        "[replay] intervals) optimum, replayed open loop on the plant, against the oracle: the same OCP on the plant's own "
+        "equations under the same box and mesh. Ratio = the replay's cost / "
         "the oracle's (1 is as good as knowing the plant); inputs held at the case's initial values for scale.")
     rows = []
     for box, rr in a.replay.items():
