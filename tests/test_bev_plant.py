@@ -4,6 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from tmscal.errors import ConfigError
 from tmscal.models.simulate import simulate
 from tmscal.plants import bev, coolant
 from tmscal.plants import components as C
@@ -253,5 +254,6 @@ def test_chiller_smoothing_rounds_only_the_kink_of_the_prediction_model():
     assert smooth.meta["chiller_smoothing_W"] == 100.0 and "chiller_smoothing_W" not in exact.meta
     np.testing.assert_array_equal(exact.rhs(np.r_[np.full(8, 30.0), 0.5, 1.0, 0.0, 3e3, 3e3], [0.5, 1, 0, 3e3, 3e3], [30, 0, 0, 0]),
                                   smooth.rhs(np.r_[np.full(8, 30.0), 0.5, 1.0, 0.0, 3e3, 3e3], [0.5, 1, 0, 3e3, 3e3], [30, 0, 0, 0]))
-    with pytest.raises(Exception, match="chiller_smoothing_W"):
-        bev.bev_model(chiller_smoothing_W=-1.0)
+    for bad in (-1.0, float("nan"), "100", True):  # a recipe's options table may carry any of these
+        with pytest.raises(ConfigError, match="chiller_smoothing_W"):
+            bev.bev_model(chiller_smoothing_W=bad)

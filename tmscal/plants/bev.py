@@ -375,7 +375,8 @@ def _functions(energy: bool, smoothing_W: float = 0.0):
 
 
 def _model(params: dict | None, energy: bool, smoothing_W: float = 0.0) -> Model:
-    if not (math.isfinite(smoothing_W) and smoothing_W >= 0):
+    if isinstance(smoothing_W, bool) or not isinstance(smoothing_W, (int, float)) or not (
+            math.isfinite(smoothing_W) and smoothing_W >= 0):
         raise ConfigError(f"bev plant: chiller_smoothing_W = {smoothing_W!r}: expected a finite number >= 0 (W)")
     x, u, d, p, xdot, y = _functions(energy, float(smoothing_W))
     states, inputs, disturbances, outputs, par = _signals()
