@@ -170,3 +170,16 @@ def test_recalibration_shortfalls_are_warnings():
     warn_acceptance(run, {"a_rel_error": {"a1_1": 0.01, "a2_1": -0.02}, "a_max_rel_error": 0.02,
                           "rmse_after": 2.0, "rmse_nominal": 1.9, "rmse_after_over_nominal": 2.0 / 1.9}, ctx)
     assert warned == []
+
+
+def test_design_gates_do_not_judge_the_recalibration():
+    from tmscal.recipes import check_acceptance
+
+    gates = {"svm_accuracy": ">= 0.98", "median_rmse_ratio": ">= 2"}
+    design = recipe(acceptance=gates)
+    assert [v["metric"] for v in check_acceptance(design, {"svm_accuracy": 0.99, "median_rmse_ratio": 1.1})] == \
+        ["svm_accuracy", "median_rmse_ratio"]
+    new = recipe(acceptance=gates, engine="new")
+    # the recalibration's metrics have no svm_accuracy: judging them by the design gates would be a ConfigError
+    assert check_acceptance(new, {"a_max_rel_error": 0.3}) == []
+    assert new.acceptance == gates

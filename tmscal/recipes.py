@@ -68,6 +68,11 @@ class Recipe(Section):
     name: str = Field(default="", exclude=True)
     path: str = Field(default="", exclude=True)
 
+    def acceptance_rules(self) -> dict[str, str]:
+        """The ``[acceptance]`` rules that judge this run; a kind whose forms produce different
+        metrics (``calibrate --engine new``) narrows them here."""
+        return self.acceptance
+
 
 def register(kind: str, command: str) -> Callable[[type[Recipe]], type[Recipe]]:
     """Class decorator: recipes of ``kind`` belong to ``command`` and validate as this class."""
@@ -244,7 +249,7 @@ def check_acceptance(recipe: Recipe, metrics: dict) -> list[dict]:
         A rule names a metric the run does not produce.
     """
     out = []
-    for key, rule in recipe.acceptance.items():
+    for key, rule in recipe.acceptance_rules().items():
         op, threshold = parse_threshold(rule, key, recipe.path)
         try:
             value = lookup_metric(metrics, key)

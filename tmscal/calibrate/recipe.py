@@ -217,6 +217,11 @@ class CalibrateRecipe(Recipe):
     analysis: AnalysisRecipe = Field(default_factory=AnalysisRecipe)
     recalibration: RecalibrationRecipe = Field(default_factory=RecalibrationRecipe)
 
+    def acceptance_rules(self) -> dict[str, str]:
+        """``[acceptance]`` gates the design run's metrics; ``--engine new`` produces the
+        recalibration's metrics instead, judged by ``[recalibration]``'s own thresholds."""
+        return {} if self.engine == "new" else self.acceptance
+
     @model_validator(mode="after")
     def _loops(self):
         if self.model is None and self.engine is None:

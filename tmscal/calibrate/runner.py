@@ -301,9 +301,6 @@ def run_fitness_svm(recipe: CalibrateRecipe, ctx: RunContext):
         m = new_engine.metrics(rec)
         new_engine.warn_acceptance(rec, m, ctx)
         m["engine"] = new_engine.register(rec, m, ctx)
-        # [acceptance] gates the design run's metrics; the recalibration is judged by
-        # [recalibration]'s own thresholds, as the warnings above.
-        recipe.acceptance = {}
         return m, new_engine.document(rec, m), rec.dataset
     res = run(recipe, ctx)
     _warn(res, ctx)
