@@ -92,6 +92,18 @@ def test_tmscal_errors_keep_their_type(executor):
     assert (info.value.file, info.value.column, info.value.row) == ("log.csv", "T_1", 7)
 
 
+def test_labels_name_the_failing_job(executor):
+    labels = [f"case {i}" for i in range(N_ITEMS)]
+    with pytest.raises(DataError) as info:
+        executor.map(data_error_on_two, range(N_ITEMS), description="ingest", labels=labels)
+    assert str(info.value).startswith("ingest, case 2: file log.csv, column 'T_1', row 7")
+    with pytest.raises(JobError, match=r"^sweep, case 3 failed: ZeroDivisionError") as info:
+        executor.map(fails_on_three, range(N_ITEMS), description="sweep", labels=labels)
+    assert info.value.index == 3
+    with pytest.raises(ValueError, match="2 labels for 6 items"):
+        executor.map(fails_on_three, range(N_ITEMS), labels=labels[:2])
+
+
 def test_no_items(executor):
     assert executor.map(fails_on_three, []) == []
 

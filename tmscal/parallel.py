@@ -130,6 +130,7 @@ class Executor:
         items: Sequence[Any],
         progress: Progress | None = None,
         description: str = "jobs",
+        labels: Sequence[str] | None = None,
     ) -> list:
         """``[fn(item) for item in items]``, run by this executor, in input order.
 
@@ -143,6 +144,9 @@ class Executor:
             Advanced by one as each job completes, in one task named ``description``.
         description : str
             Names the stage in the progress bar and in error messages.
+        labels : sequence of str, optional
+            One per item: names the failing job in error messages (``"controller 'pi' on 'hot'"``)
+            instead of its index.
 
         Returns
         -------
@@ -153,7 +157,8 @@ class Executor:
         ------
         TmscalError
             The job's own error, of its own type and attributes, with
-            ``"<description> item <i> (of <n>): "`` prefixed to its message.
+            ``"<description> item <i> (of <n>): "`` (or ``"<description>, <label>: "``) prefixed
+            to its message.
         JobError
             For any other exception raised by a job, naming the item's index.
 
@@ -163,6 +168,8 @@ class Executor:
         is the lowest failing index, in parallel the first to finish.
         """
         items = list(items)
+        if labels is not None and len(labels) != len(items):
+            raise ValueError(f"{len(labels)} labels for {len(items)} items")
         results: list = [None] * len(items)
         # closing(): a failure cancels the queued jobs now, not when the traceback is freed.
         with of(progress).task(description, total=len(items)) as advance, contextlib.closing(
@@ -170,7 +177,9 @@ class Executor:
         ) as outcomes:
             for index, ok, value, text in outcomes:
                 if not ok:
-                    raise _job_failure(description, index, len(items), value, text)
+                    where = f"{description}, {labels[index]}" if labels is not None else \
+                        f"{description} item {index} (of {len(items)})"
+                    raise _job_failure(where, index, value, text)
                 results[index] = value
                 advance(1)
         return results
@@ -229,9 +238,8 @@ class Executor:
         return f"Executor(jobs={self.jobs}, scheduler={self.scheduler!r})"
 
 
-def _job_failure(description: str, index: int, total: int, exc: BaseException, text: str) -> Exception:
-    """The exception the caller sees for job ``index`` failing with ``exc``."""
-    where = f"{description} item {index} (of {total})"
+def _job_failure(where: str, index: int, exc: BaseException, text: str) -> Exception:
+    """The exception the caller sees for job ``index`` (named by ``where``) failing with ``exc``."""
     if isinstance(exc, TmscalError):
         exc.args = (f"{where}: {exc.args[0] if exc.args else ''}",) + exc.args[1:]
         error = exc

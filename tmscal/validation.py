@@ -197,7 +197,8 @@ def run_closed_loop_recipe(recipe, ctx):
         from tmscal.parallel import Executor
 
         executor = Executor()
-    results = executor.map(run_job, jobs, ctx.progress, description="closed loops")
+    results = executor.map(run_job, jobs, ctx.progress, description="closed loops",
+                           labels=[f"controller {j.controller!r} on condition {j.condition!r}" for j in jobs])
     outcomes = {(o.controller, o.condition): o for o in results}
     metrics = {"controllers": {c: {cond: outcomes[(c, cond)].metrics for cond in recipe.conditions} for c in recipe.controllers}}
     metrics["comparison"] = comparison(recipe, metrics["controllers"])

@@ -160,7 +160,8 @@ def run_matrix(recipe, plant, model, controllers, cases, executor=None, progress
 
     noise = noise_vector(recipe, plant)
     items = [(recipe, plant, model, ctrl, case, noise, recipe.seed + 1000 * k) for k, case in enumerate(cases) for ctrl in controllers]
-    return (executor or Executor()).map(_run_item, items, progress=progress, description=description)
+    labels = [f"controller {ctrl.name!r} on condition {case.id!r}" for case in cases for ctrl in controllers]
+    return (executor or Executor()).map(_run_item, items, progress=progress, description=description, labels=labels)
 
 
 def scaled_params(plant: Model, patterns, factor: float) -> dict[str, float]:
