@@ -141,22 +141,27 @@ def free_run_batch(job: tuple) -> list[FreeRun]:
     return [free_run(model, p, judge, m, with_derivatives=bool(rest and rest[0])) for p in pieces]
 
 
-def free_run(model, piece: Piece, judge: Judge, m: Model | None = None, *, with_derivatives: bool = False) -> FreeRun:
+def free_run(model, piece: Piece, judge: Judge, m: Model | None = None, *, with_derivatives: bool = False,
+             x0: np.ndarray | None = None, simulate_options: dict | None = None) -> FreeRun:
     """Free run of one piece (``m``: the model's protocol form, if already built).
 
     The model's states start at the piece's first filtered (or raw) sample of the recipe's
     states; a model with states of its own beyond them starts those at its ``x0`` hint
-    (``model.meta["x0"]``, else 0). With ``with_derivatives`` and a model with ``rhs``, also the
-    right-hand side's squared error against the derivative estimates (for the reported sets).
+    (``model.meta["x0"]``, else 0). A kind that knows better (a grey box whose unmeasured
+    states are quasi-steady) passes the whole initial state ``x0``, shape (n_x,), and its
+    integrator in ``simulate_options`` (keywords of :func:`~tmscal.models.simulate.simulate`).
+    With ``with_derivatives`` and a model with ``rhs``, also the right-hand side's squared
+    error against the derivative estimates (for the reported sets).
     """
     m = m if m is not None else as_model(model)
     roles = judge.roles
-    x_start = piece.x[0] if judge.initial == "filtered" else piece.x_raw[0]
-    x0 = _initial_state(m, roles, x_start)
+    if x0 is None:
+        x_start = piece.x[0] if judge.initial == "filtered" else piece.x_raw[0]
+        x0 = _initial_state(m, roles, x_start)
     deriv = None
     if with_derivatives and piece.x_dot is not None and hasattr(model, "rhs"):
         deriv = np.sum((model.rhs(piece.x, piece.u, piece.d) - piece.x_dot) ** 2, axis=0)
-    res = simulate(m, piece.t, x0, piece.u, piece.d, check_bounds=False)
+    res = simulate(m, piece.t, x0, piece.u, piece.d, check_bounds=False, **(simulate_options or {}))
     if not res.success:
         return FreeRun(piece.name, res.status, res.t_diverged, res.state_diverged, deriv_sse=deriv, message=res.message)
     names = m.output_names

@@ -34,19 +34,18 @@ from tmscal.identify.greybox.loop import STEADY_PARAMS as LOOP_PARAMS
 from tmscal.identify.greybox.loop import fit_loop, loop_functions
 from tmscal.identify.greybox.lsq import ParamFit, identifiability
 from tmscal.identify.greybox.recipe import GreyboxRecipe
+from tmscal.identify.evaluate import Judge, divergence_bounds, free_run
 from tmscal.identify.greybox.steady import SteadyPoint, detect, slope_limits
+from tmscal.identify.pieces import Piece, Roles
 from tmscal.models.protocol import Model
-from tmscal.models.simulate import simulate
 from tmscal.plants import dyno as D
 from tmscal.plants import fluids
 from tmscal.progress import of
 
 FIXED = ("C_c", "C_o", "C_w")
-OUTLET_RANGE = (-30.0, 250.0)
+"""Parameters never fitted: the fluids' specific heats."""
 INLET_NOISE_K = 0.02
 """Outlet noise (K) of the engine-mass fit above which a fluid too fast for the samples is warned of."""
-"""degC: a free run whose simulated measured temperatures leave this range has diverged."""
-"""Parameters never fitted: the fluids' specific heats."""
 
 
 @dataclass
@@ -71,6 +70,7 @@ class ValidationRun:
     simulated: dict
     rmse: dict
     status: str
+    message: str = ""  # where and how it diverged
 
 
 @dataclass
@@ -377,19 +377,20 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
                           f"{before:.3g} K from the components, {after:.3g} K fitted together"] + f.identifiability.findings()
             s.detail = {"rms_before_K": before, "rms_after_K": after}
         two_step = dict(run.params)
+        jd = judge([frame(i) for i in sorted({*steady_cases, *transient_cases, *validation_cases})])
         refine_info = None
         if recipe.refine.enabled:
-            refine_info = _refine(recipe, ds, run, two_step, frame, C)
+            refine_info = _refine(recipe, ds, run, two_step, frame, jd)
         advance(1)
 
         model = D.greybox_model({k: v for k, v in run.params.items() if k in D.PARAMS})
         model.meta.update({"identified_from": ds.name, "recipe": recipe.name, "kind": "greybox",
                            "fluids": recipe.fluids.model_dump(), "refined": bool(refine_info and refine_info["kept"])})
         t0 = time.perf_counter()
-        validation = [_validate(model, frame(i), ds.cases[i].get("label", str(i))) for i in validation_cases]
+        validation = [_validate(model, frame(i), ds.cases[i].get("label", str(i)), jd) for i in validation_cases]
         for v in validation:
             if v.status != "ok":
-                run.warn("validation_diverged", f"the identified plant diverged on validation case {v.name}")
+                run.warn("validation_diverged", f"the identified plant diverged on validation case {v.name}: {v.message}")
         run.steps.append(Step("validation", wall_s=time.perf_counter() - t0, detail={"n_cases": len(validation)}))
         advance(1)
 
@@ -425,21 +426,41 @@ def initial_state(params: dict, fr, k: int = 0) -> np.ndarray:
     return np.clip(x, fr["T_cw_in"].to_numpy()[k], 195.0)  # inside the model's state bounds whatever the estimates
 
 
-def _validate(model: Model, fr, name: str) -> ValidationRun:
+ROLES = Roles(states=[], inputs=list(D.INPUTS), disturbances=list(D.DISTURBANCES), outputs=list(D.TEMPERATURES))
+"""The grey box's channels as the shared free run sees them: its measured temperatures are
+outputs (the engine blocks and heater coils are states the rig does not measure)."""
+
+
+def as_piece(fr, name: str) -> Piece:
+    """A dataset record as a :class:`~tmscal.identify.pieces.Piece` of :data:`ROLES`."""
     u, d = _measured_inputs(fr)
     t = _col(fr, "t")
+    return Piece(name, {}, t - t[0], np.zeros((len(t), 0)), u, d, np.column_stack([_col(fr, k) for k in D.TEMPERATURES]),
+                 t_start=float(t[0]))
+
+
+def judge(frames: list) -> Judge:
+    """The divergence judge of a grey-box run: each measured temperature's bounds from the records
+    the plant is identified and validated on (:func:`~tmscal.identify.evaluate.divergence_bounds`),
+    the same rule as every identify kind."""
+    units = dict.fromkeys(D.TEMPERATURES, "degC")
+    return Judge(ROLES, units, divergence_bounds([as_piece(fr, "") for fr in frames], ROLES, units), initial="raw")
+
+
+def _validate(model: Model, fr, name: str, jd: Judge) -> ValidationRun:
+    piece = as_piece(fr, name)
     x0 = initial_state(D.params_of(model), fr)
-    # a free run diverges when what is measured leaves its physical range, not when a state the rig
-    # does not measure (a heater coil at a trickle of flow) passes the model's nominal bound
-    res = simulate(model, t, x0, u, d, method="rk4", substeps=D.SUBSTEPS, check_bounds=False)
-    n = res.y.shape[0]
-    meas = {k: _col(fr, k)[:n] for k in D.TEMPERATURES}
-    sim = {k: res.y[:, model.output_names.index(k)] for k in D.TEMPERATURES}
-    lo, hi = OUTLET_RANGE
-    bad = [k for k in D.TEMPERATURES if not np.all(np.isfinite(sim[k]) & (sim[k] > lo) & (sim[k] < hi))]
-    status = res.status if res.status != "ok" else ("diverged" if bad else "ok")
-    rmse = {k: float(M.rmse(meas[k], sim[k])) if status == "ok" else float("nan") for k in D.TEMPERATURES}
-    return ValidationRun(name, t[:n], meas, sim, rmse, status)
+    # a free run diverges when what is measured leaves its range, not when a state the rig does
+    # not measure (a heater coil at a trickle of flow) passes the model's nominal bound
+    run = free_run(model, piece, jd, x0=x0, simulate_options={"method": "rk4", "substeps": D.SUBSTEPS})
+    t = _col(fr, "t")
+    meas = {k: piece.y_raw[:, j] for j, k in enumerate(D.TEMPERATURES)}
+    if not run.ok:
+        nan = np.full(len(t), np.nan)
+        return ValidationRun(name, t, meas, dict.fromkeys(D.TEMPERATURES, nan), dict.fromkeys(D.TEMPERATURES, float("nan")),
+                             run.status, run.message)
+    sim = {k: run.y[:, j] for j, k in enumerate(D.TEMPERATURES)}
+    return ValidationRun(name, t, meas, sim, {k: float(M.rmse(meas[k], sim[k])) for k in D.TEMPERATURES}, "ok")
 
 
 # --- joint refinement -----------------------------------------------------------------------------
@@ -503,7 +524,7 @@ def _quasi_steady_states(params: dict, fr) -> np.ndarray:
     return X
 
 
-def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, C) -> dict:
+def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, jd: Judge) -> dict:
     """Refine every free parameter on segment simulation error; keep the result per ``refine.prefer``."""
     from tmscal.identify.estimate import Case, estimate
 
@@ -530,8 +551,8 @@ def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, C) -> d
                        n_segments=spec.n_segments, seed=recipe.seed, max_iter=spec.max_iter, ridge=spec.ridge,
                        substeps=D.SUBSTEPS, what="greybox refinement")
         refined = {**two_step, **dict(zip(free, res.p))}
-        before = _training_error(two_step, cases_idx, frame)
-        after = _training_error(refined, cases_idx, frame)
+        before = _training_error(two_step, cases_idx, frame, jd)
+        after = _training_error(refined, cases_idx, frame, jd)
         keep = res.success and (spec.prefer == "refined" or after < before)
         info = {"kept": bool(keep), "result": res.to_dict(), "free": free, "training_rmse_before_K": before,
                 "training_rmse_after_K": after, "refined": refined}
@@ -550,12 +571,12 @@ def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, C) -> d
     return info
 
 
-def _training_error(params: dict, cases_idx, frame) -> float:
-    """Mean RMSE (K) of the two engine outlets in free runs over records ``cases_idx``."""
+def _training_error(params: dict, cases_idx, frame, jd: Judge) -> float:
+    """Mean RMSE (K) of the two engine outlets in free runs over records ``cases_idx`` (inf if one diverges)."""
     model = D.greybox_model({k: v for k, v in params.items() if k in D.PARAMS})
     errs = []
     for i in cases_idx:
-        v = _validate(model, frame(i), str(i))
+        v = _validate(model, frame(i), str(i), jd)
         errs += [v.rmse["T_eng_out_c"], v.rmse["T_eng_out_o"]]
     errs = np.asarray(errs)
     return float(np.mean(errs)) if np.all(np.isfinite(errs)) else float("inf")
