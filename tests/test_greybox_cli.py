@@ -38,6 +38,10 @@ def test_dyno_quick_recipe_identifies_validates_and_reports(tmp_path):
     assert code == {"ok": 0, "degraded": 4}[s["status"]]
     m = s["metrics"]
     assert m["validation_rmse_coolant_K"] < 3.0 and m["validation_rmse_oil_K"] < 4.0
+    # the shared simple baselines: holding the first value is the pooled RMSE the headline quotes
+    b = m["baselines"]["T_eng_out_c"]
+    assert set(b) == {"hold", "mean", "static"} and b["hold"] == m["baseline_rmse_coolant_K"]
+    assert m["validation_rmse_coolant_K"] < min(b.values())
     assert m["n_steady_points"] >= 20 and m["steps"]["engine steady state"]["status"] == "ok"
     # the coolant's fluid is too fast for 1 Hz samples of a noisy inlet: said, and it does not degrade the run
     (notice,) = [w for w in s["warnings"] if w["code"] == "engine_mass_inlet_noise"]

@@ -37,6 +37,7 @@ from tmscal.identify.greybox.recipe import GreyboxRecipe
 from tmscal.identify.evaluate import Judge, divergence_bounds, free_run
 from tmscal.identify.greybox.steady import SteadyPoint, detect, slope_limits
 from tmscal.identify.pieces import Piece, Roles
+from tmscal.identify.summary import baselines
 from tmscal.models.protocol import Model
 from tmscal.plants import dyno as D
 from tmscal.plants import fluids
@@ -89,6 +90,7 @@ class GreyboxResult:
     two_step_params: dict
     refine: dict | None = None
     stage_s: dict = field(default_factory=dict)
+    baselines: dict = field(default_factory=dict)  # channel -> {hold, mean, static}: RMSE on validation (identify.summary)
 
     def step(self, name: str) -> Step:
         return next(s for s in self.steps if s.name == name)
@@ -392,6 +394,8 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
             if v.status != "ok":
                 run.warn("validation_diverged", f"the identified plant diverged on validation case {v.name}: {v.message}")
         run.steps.append(Step("validation", wall_s=time.perf_counter() - t0, detail={"n_cases": len(validation)}))
+        simple = baselines([as_piece(frame(i), "") for i in sorted({*steady_cases, *transient_cases})],
+                           [as_piece(frame(i), v.name) for i, v in zip(validation_cases, validation)], ROLES)
         advance(1)
 
     prov = ds.provenance.get("plant_params")
@@ -399,7 +403,7 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
     stage = {s.name: s.wall_s for s in run.steps}
     stage["total"] = time.perf_counter() - t_all
     return GreyboxResult(recipe, ds, run.params, run.ci95, run.identifiable, true, run.steps, points, validation,
-                         run.warnings, model, two_step, refine_info, stage)
+                         run.warnings, model, two_step, refine_info, stage, simple)
 
 
 def fit_loop_residual(params, free, u, d, x0, y) -> np.ndarray:

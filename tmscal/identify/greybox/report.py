@@ -15,6 +15,15 @@ def _fmt(v, digits=4):
     return None if v is None or (isinstance(v, float) and not np.isfinite(v)) else float(f"{v:.{digits}g}")
 
 
+def _best(m: dict, channel: str) -> str:
+    """The least of the simple baselines (hold, mean, static fit on the inputs) of ``channel``, in words."""
+    b = m["baselines"].get(channel) or {}
+    if not b:
+        return "(none: no validation cases)"
+    name = min(b, key=b.get)
+    return f"{b[name]:.3g} K ({name})"
+
+
 def _headline(res: GreyboxResult, m: dict, entry) -> list[str]:
     c, o = m["validation_rmse_coolant_K"], m["validation_rmse_oil_K"]
     bc, bo = m["baseline_rmse_coolant_K"], m["baseline_rmse_oil_K"]
@@ -24,7 +33,7 @@ def _headline(res: GreyboxResult, m: dict, entry) -> list[str]:
     if c is not None:
         lines.append(f"Validation (the whole identified plant in free run on the validation campaign): engine-outlet RMSE "
                      f"{c:.3g} K coolant, {o:.3g} K oil; holding the first measured temperature gives {bc:.3g} K and "
-                     f"{bo:.3g} K.")
+                     f"{bo:.3g} K, the best simple baseline {_best(m, 'T_eng_out_c')} and {_best(m, 'T_eng_out_o')}.")
     else:
         lines.append("Validation: the identified plant did not run through every validation case (see warnings).")
     if m["max_rel_error_identifiable"] is not None:

@@ -34,12 +34,6 @@ def pooled_rmse(res: GreyboxResult, channel: str) -> float | None:
     return float(np.sqrt(np.mean(e**2)))
 
 
-def baseline_rmse(res: GreyboxResult, channel: str) -> float | None:
-    """The naive baseline: the temperature held at its first measured value, pooled RMSE."""
-    err = [v.measured[channel] - v.measured[channel][0] for v in res.validation]
-    return float(np.sqrt(np.mean(np.concatenate(err) ** 2))) if err else None
-
-
 def parameter_rows(res: GreyboxResult) -> dict:
     out = {}
     for k, v in res.params.items():
@@ -63,8 +57,9 @@ def metrics(res: GreyboxResult) -> dict:
         "n_parameters": len(params),
         "validation_rmse_coolant_K": pooled_rmse(res, "T_eng_out_c"),
         "validation_rmse_oil_K": pooled_rmse(res, "T_eng_out_o"),
-        "baseline_rmse_coolant_K": baseline_rmse(res, "T_eng_out_c"),
-        "baseline_rmse_oil_K": baseline_rmse(res, "T_eng_out_o"),
+        "baseline_rmse_coolant_K": res.baselines.get("T_eng_out_c", {}).get("hold"),
+        "baseline_rmse_oil_K": res.baselines.get("T_eng_out_o", {}).get("hold"),
+        "baselines": res.baselines,
         "validation": {v.name: {"status": v.status, "rmse_K": v.rmse} for v in res.validation},
         "n_steady_points": len(res.steady_points),
         "steady_state": {k: res.step("steady-state detection").detail[k] for k in ("rule", "slope_limits", "noise_sd")},
