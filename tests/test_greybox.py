@@ -357,3 +357,19 @@ def test_validation_free_run_is_judged_by_the_shared_divergence_rule(transients)
     hot = D.greybox_model({**TRUE, "a0_1": 40 * TRUE["a0_1"]})  # far more heat than the data saw: the coolant runs away
     bad = _validate(hot, fr, "hot engine", jd)
     assert bad.status == "diverged" and "left its bounds" in bad.message and np.isnan(bad.rmse["T_eng_out_c"])
+
+
+def test_whole_structure_free_run_divergence_is_named():
+    from tmscal.identify.estimate import Case
+    from tmscal.identify.greybox.structures import structure_model
+    from tmscal.identify.greybox.whole import free_runs
+
+    t = np.arange(200.0)
+    u = np.ones((200, 1))
+    y = (20.0 + 10.0 * (1 - np.exp(-t / 30.0)))[:, None]  # dT/dt = -(T - 30)/30 = -T/30 + 1
+    fit, held = Case(t[:100], y[:100], u[:100], np.zeros((100, 0)), "fit"), Case(t[:100], y[100:], u[100:], np.zeros((100, 0)), "held")
+    test, e, diverged = free_runs(structure_model("first_order", {"a": 1 / 30, "b": 0.0, "c": 1.0}), [fit], [held])
+    assert diverged == [] and np.max(np.abs(e)) < 0.02  # the true law, RK4 at 1 s
+    test, e, diverged = free_runs(structure_model("first_order", {"a": -0.05, "b": 0.0, "c": 0.0}), [fit], [held])
+    assert len(diverged) == 1 and diverged[0].startswith("held: 'T' = ") and "left its bounds" in diverged[0]
+    assert np.isnan(test[0][2]).all() and np.isnan(e).all()

@@ -17,9 +17,10 @@ import numpy as np
 from tmscal.data import store
 from tmscal.errors import ConfigError, DataError
 from tmscal.identify.estimate import Case, estimate
+from tmscal.identify.evaluate import Judge, divergence_bounds, free_run
 from tmscal.identify.greybox.lsq import identifiability
 from tmscal.identify.greybox.structures import PARAMS, structure_model
-from tmscal.models.simulate import simulate
+from tmscal.identify.pieces import Piece, Roles
 
 
 @dataclass
@@ -35,6 +36,7 @@ class StructureFit:
     test_rmse: float
     test: list = field(default_factory=list)  # (t, measured, simulated) per case
     wall_s: float = 0.0
+    diverged: list = field(default_factory=list)  # per held-out case that diverged: where and how
 
 
 @dataclass
@@ -74,17 +76,44 @@ def _fit_one(name: str, cases_fit, cases_test, start: dict, spec, seed: int) -> 
     ident = identifiability(res.jacobian, res.p, names)
     half = res.ci95()
     params = dict(zip(names, (float(v) for v in res.p)))
-    fitted = structure_model(name, params)
-    test, errs = [], []
-    for c in cases_test:
-        sim = simulate(fitted, c.t, c.x[0], c.u, c.d, method="rk4")
-        ys = sim.y[:, 0] if sim.success else np.full(len(c.t), np.nan)
-        test.append((c.t[: len(ys)], c.x[: len(ys), 0], ys))
-        errs.append(ys - c.x[: len(ys), 0])
-    e = np.concatenate(errs)
+    test, e, diverged = free_runs(structure_model(name, params), cases_fit, cases_test)
     return StructureFit(name, params, dict(zip(names, (float(h) for h in half))), res.status,
                         ident.findings(), float(res.rmse_after[0]), float(np.sqrt(np.mean(e**2))), test,
-                        time.perf_counter() - t0)
+                        time.perf_counter() - t0, diverged)
+
+
+ROLES = Roles(states=["T"], inputs=["W"], disturbances=[], outputs=[])
+"""A structure's channels as the shared free run sees them (:func:`structure_model`'s names)."""
+UNITS = {"T": "degC"}
+
+
+def _piece(c: Case) -> Piece:
+    return Piece(c.name, {}, c.t, c.x, c.u, c.d, np.zeros((len(c.t), 0)))
+
+
+def free_runs(fitted, cases_fit: list, cases_test: list) -> tuple[list, np.ndarray, list]:
+    """Free runs of ``fitted`` over the held-out parts, judged by the shared divergence rule with
+    bounds from the fitted parts.
+
+    Returns
+    -------
+    test : list of (t, measured, simulated)
+        Per held-out part; ``simulated`` is NaN where the run diverged.
+    errors : ndarray, shape (n,)
+        Simulated minus measured, every part concatenated.
+    diverged : list of str
+        Per part that diverged: its name, where and how.
+    """
+    jd = Judge(ROLES, UNITS, divergence_bounds([_piece(c) for c in cases_fit], ROLES, UNITS), initial="raw")
+    test, errs, diverged = [], [], []
+    for c in cases_test:
+        run = free_run(fitted, _piece(c), jd, simulate_options={"method": "rk4"})
+        if not run.ok:
+            diverged.append(f"{c.name}: {run.message or run.status}")
+        ys = run.x[:, 0] if run.ok else np.full(len(c.t), np.nan)
+        test.append((c.t, c.x[:, 0], ys))
+        errs.append(ys - c.x[:, 0])
+    return test, np.concatenate(errs), diverged
 
 
 def _after_steps(fit: StructureFit, cases_test, max_lag_s: float, dt: float) -> dict:
@@ -136,6 +165,8 @@ def identify_structure(recipe, *, store_dir=None, progress=None) -> WholeResult:
                      spec, recipe.seed) for name in dict.fromkeys([spec.name, spec.baseline])]
     warnings = [(f"{f.name}_not_converged", f"{f.name}: output-error fit ended with {f.status}") for f in fits
                 if f.status in ("max_nfev", "improper_input")]
+    warnings += [(f"{f.name}_diverged", f"{f.name}: the free run diverged on {len(f.diverged)} of {len(test_cases)} held-out "
+                  f"parts (test RMSE not defined); first: {f.diverged[0]}") for f in fits if f.diverged]
     steps = _after_steps(fits[0], test_cases, spec.step_window_s, dt)
     return WholeResult(recipe, ds, fits, splits, warnings, {f.name: f.wall_s for f in fits} | {"total": time.perf_counter() - t_all},
                        steps)
