@@ -150,3 +150,17 @@ def test_plant_options_reach_the_builder_and_apply_to_plants_only():
 
     with pytest.raises(ConfigError, match="does not take the options"):
         resolve_model(ModelRef(plant="bev", options={"smoothing": 1.0}))
+
+
+def test_a_closed_loops_model_spec_shares_the_reference_rules_and_adds_step_tests():
+    from tmscal.control.factory import ModelSpec
+
+    refs = ModelSpec(run="bev-sindy", candidate="global", configuration=["chiller", "radiator"], commands=False).refs()
+    assert [(r.run, r.candidate, r.configuration, r.commands) for r in refs] == \
+        [("bev-sindy", "global", "chiller", False), ("bev-sindy", "global", "radiator", False)]
+    assert ModelSpec(plant="bev", options={"chiller_smoothing_W": 100.0}).refs()[0].options == {"chiller_smoothing_W": 100.0}
+    with pytest.raises(ValueError, match=r"exactly one of model.run, model.artifact, model.plant, model.step_test \(got none\)"):
+        ModelSpec(u_bounds={"fan": (0.0, 1.0)})
+    with pytest.raises(ValueError, match="model.options applies to model.plant only"):
+        ModelSpec(run="bev-sindy", options={"chiller_smoothing_W": 100.0})
+    assert ModelSpec(step_test={"states": ["T"], "u0": {"fan": 1.0}}).step_test is not None

@@ -287,7 +287,7 @@ def build_modes(ms: factory.ModelSpec, plant: Model, *, out_root="reports", stor
     """Resolve ``ms`` to one :class:`~tmscal.control.predictive.Mode` per configuration (``step_test``:
     one mode identified on ``plant`` from ``x0`` at ``cycle``'s operating point)."""
     from tmscal.models.derived import with_outputs
-    from tmscal.models.reference import ModelRef, resolve_model
+    from tmscal.models.reference import resolve_model
 
     if ms.step_test is not None:
         from tmscal.identify.step_tests import step_test_mode
@@ -295,12 +295,10 @@ def build_modes(ms: factory.ModelSpec, plant: Model, *, out_root="reports", stor
         mode, provenance, notes = step_test_mode(ms, plant, cycle, x0)
         return ModelSetup([mode], [provenance], notes)
 
-    configs = ms.configuration if isinstance(ms.configuration, list) else [ms.configuration]
     setup = ModelSetup([])
     u_lo_p, u_hi_p = plant.bounds("inputs")
-    for conf in configs:
-        ref = ModelRef(run=ms.run, artifact=ms.artifact, plant=ms.plant, params=ms.params, options=ms.options,
-                       configuration=conf, commands=ms.commands)
+    for ref in ms.refs():
+        conf = ref.configuration
         res = resolve_model(ref, out_root=out_root, store=store)
         m = with_outputs(res.model, {k: (v.expr, v.unit) for k, v in ms.derived.items()})
         missing = [n for n in m.input_names if n not in plant.input_names]

@@ -9,13 +9,14 @@ Model-based types get their prediction models as :class:`~tmscal.control.predict
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field, model_validator
 
 from tmscal.control.base import Controller
 from tmscal.control.objective import Objective
 from tmscal.identify.step_tests import StepTestSpec
+from tmscal.models.reference import ModelRef, ModelSource
 from tmscal.recipes import Section
 
 
@@ -26,7 +27,7 @@ class DerivedOutput(Section):
     unit: str = "1"
 
 
-class ModelSpec(Section):
+class ModelSpec(ModelSource):
     """A controller's prediction model: ``[model]`` of :mod:`tmscal.models.reference`, plus what a
     controller needs around it.
 
@@ -43,19 +44,21 @@ class ModelSpec(Section):
     each condition's operating point (:mod:`tmscal.identify.step_tests`), in the plant's input box.
     """
 
-    run: str | None = None
-    artifact: str | None = None
-    plant: str | None = None
-    params: dict[str, float] = Field(default_factory=dict)
-    options: dict[str, float | str] = Field(default_factory=dict)
+    SOURCES: ClassVar[tuple[str, ...]] = (*ModelSource.SOURCES, "step_test")
+
     configuration: str | list[str] | None = None
-    commands: bool = True
     derived: dict[str, DerivedOutput] = Field(default_factory=dict)
     bounds: Literal["trusted", "full"] = "trusted"
     margin: float = Field(default=0.1, ge=0)
     state_margin: float = Field(default=0.5, ge=0)
     u_bounds: dict[str, tuple[float, float]] = Field(default_factory=dict)
     step_test: StepTestSpec | None = None
+
+    def refs(self) -> list[ModelRef]:
+        """One :class:`~tmscal.models.reference.ModelRef` per configuration (a run, artifact or plant source)."""
+        configs = self.configuration if isinstance(self.configuration, list) else [self.configuration]
+        base = self.model_dump(include=set(ModelSource.model_fields) - {"configuration"})
+        return [ModelRef(**base, configuration=c) for c in configs]
 
 
 class ControllerSpec(Section):

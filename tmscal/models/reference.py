@@ -28,6 +28,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -40,8 +41,13 @@ ACTUATOR_SUFFIX = "_act"
 """Name suffix of an actuator-lag state (``V1_act`` lags the command ``V1``): its range is the command's."""
 
 
-class ModelRef(Section):
-    """The ``[model]`` section: exactly one of ``run``, ``artifact`` or ``plant``."""
+class ModelSource(Section):
+    """Where a model comes from: exactly one of :attr:`SOURCES` (``run``, ``artifact`` or ``plant``),
+    with what applies to it. :class:`ModelRef` (assess-ocp, calibrate) and a closed loop's
+    ``[model]`` (:class:`tmscal.control.factory.ModelSpec`, which adds its own source and what a
+    controller needs around the model) both derive from it."""
+
+    SOURCES: ClassVar[tuple[str, ...]] = ("run", "artifact", "plant")
 
     run: str | None = Field(default=None, description="a recipe stem (its <out>/<stem>/latest) or a path to a run directory")
     artifact: str | None = Field(default=None, description="a model artifact: tmscal.model or tmscal.sindy-model JSON")
@@ -56,9 +62,9 @@ class ModelRef(Section):
 
     @model_validator(mode="after")
     def _one_source(self):
-        given = [k for k in ("run", "artifact", "plant") if getattr(self, k) is not None]
+        given = [k for k in self.SOURCES if getattr(self, k) is not None]
         if len(given) != 1:
-            raise ValueError(f"give exactly one of model.run, model.artifact, model.plant (got {given or 'none'})")
+            raise ValueError(f"give exactly one of {', '.join('model.' + k for k in self.SOURCES)} (got {given or 'none'})")
         if self.params and self.plant is None:
             raise ValueError("model.params applies to model.plant only")
         if self.options and self.plant is None:
@@ -68,6 +74,10 @@ class ModelRef(Section):
         if self.candidate is not None and self.run is None:
             raise ValueError("model.candidate applies to model.run only")
         return self
+
+
+class ModelRef(ModelSource):
+    """The ``[model]`` section: exactly one of ``run``, ``artifact`` or ``plant``, one configuration."""
 
     def describe(self) -> str:
         if self.plant is not None:
