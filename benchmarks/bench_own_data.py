@@ -67,10 +67,13 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--jobs", type=int, default=1, help="worker processes per identify run (the machine is shared)")
+    ap.add_argument("--no-peer", action="store_true", help="skip the plain OE peer (its figures do not depend on tmscal; "
+                    "minutes on the wall)")
+    ap.add_argument("--keep", type=Path, help="write the logs, store and reports here (kept) instead of a temporary directory")
     a = ap.parse_args(argv)
     JOBS[1] = str(a.jobs)
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+        tmp = a.keep or Path(tmp)
         rows = []
         for seed in a.seeds:
             for kind, make in own_data.MAKERS.items():
@@ -79,7 +82,7 @@ def main(argv=None) -> None:
                 assert run(["ingest", str(csv), "--dataset", name, "--channels", str(cmap), "--store", str(tmp / "store"),
                             "--out", str(tmp / "reports"), "--quiet"]) == 0
                 ours = _identify(TEMPLATE, tmp / "reports", tmp / "store", "--dataset", name, "--set", SPLIT)
-                peer = _plain(tmp / "store", name, *ROLES[kind])
+                peer = {"rmse": {}, "wall_s": float("nan")} if a.no_peer else _plain(tmp / "store", name, *ROLES[kind])
                 rows.append((name, ours, peer))
         print("\nOwn recordings: template (dataset and split only) against a plain numpy/scipy linear output-error fit")
         print(f"{'recording':<12} {'channel':<8} {'template':>10} {'plain OE':>10}  {'structure':<22} {'status':<9} {'s':>6} {'peer s':>7}")

@@ -2,12 +2,18 @@
 
 from dataclasses import dataclass
 
-from tmscal.identify.runner import LADDER_TOLERANCE, _parsimonious
+import numpy as np
+import pytest
+
+from tmscal.identify import evaluate as E
+from tmscal.identify.pieces import Piece, Roles
+from tmscal.identify.runner import LADDER_TOLERANCE, _parsimonious, decisively_better
 
 
 @dataclass
 class Cand:
     key: tuple
+    validation_blocks: np.ndarray | None = None
 
 
 def test_the_smallest_rung_within_the_tolerance_of_the_best_wins():
@@ -18,3 +24,33 @@ def test_the_smallest_rung_within_the_tolerance_of_the_best_wins():
     assert c is best  # 20 % worse is not noise
     i, c = _parsimonious([(0, diverging), (1, Cand((1, 0.051, 5)))])
     assert c is diverging  # among equally diverging candidates too
+
+
+def test_a_richer_rung_must_win_consistently_over_the_validation_windows():
+    simple = Cand((0, 0.100, 3), np.full(8, 0.100))
+    # 12 % better pooled, but all of it on one window out of eight: one stretch of the data
+    lucky = Cand((0, 0.088, 9), np.array([0.02, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]))
+    assert not decisively_better(lucky, simple)
+    assert _parsimonious([(0, simple), (1, lucky)])[1] is simple
+    # 12 % better on every window, with a little scatter: taken
+    steady = Cand((0, 0.088, 9), 0.088 * np.array([1.02, 0.98, 1.01, 0.99, 1.0, 1.03, 0.97, 1.0]))
+    assert decisively_better(steady, simple)
+    assert _parsimonious([(0, simple), (1, steady)])[1] is steady
+    # fewer than three windows finite in both: the score alone decides
+    few = Cand((0, 0.088, 9), np.array([0.05, np.nan, np.nan]))
+    assert decisively_better(few, Cand((0, 0.100, 3), np.array([0.1, 0.1, np.nan])))
+
+
+def test_validation_windows_cut_each_piece_and_pool_to_the_piece_rmse():
+    assert [(w.start, w.stop) for w in E.blocks(80, 1)] == [(i * 10, i * 10 + 10) for i in range(8)]
+    assert len(E.blocks(80, 3)) == 3 and len(E.blocks(80, 8)) == 1 and len(E.blocks(12, 1)) == 2
+    rng = np.random.default_rng(0)
+    roles = Roles(["T"], ["u"], [], [])
+    pieces = [Piece(f"p{i}", {}, np.arange(80.0), rng.normal(size=(80, 1)), np.zeros((80, 1)), np.zeros((80, 0)),
+                    np.zeros((80, 0))) for i in range(2)]
+    runs = [E.FreeRun("p0", "ok", x=np.zeros((80, 1)), y=np.zeros((80, 0))), E.FreeRun("p1", "diverged")]
+    err = E.errors(pieces, runs, E.Judge(roles, {"T": "K", "u": "1"}))
+    assert err.block_rmse.shape == (8, 1) and np.isnan(err.block_rmse[4:]).all()
+    # four equal windows of the piece that ran: their mean square is the piece's
+    assert np.mean(err.block_rmse[:4] ** 2) == pytest.approx(err.case_rmse[0, 0] ** 2)
+    np.testing.assert_allclose(E.block_scores(err, {"T": 2.0})[:4], err.block_rmse[:4, 0] / 2.0)

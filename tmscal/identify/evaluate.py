@@ -213,6 +213,9 @@ class SetErrors:
         None for a channel whose measurements change sign (SMAPE means nothing there).
     case_rmse : ndarray, shape (n_pieces, n_channels)
         Per piece and channel, NaN where diverged.
+    block_rmse : ndarray, shape (n_blocks, n_channels)
+        Per window and channel: each piece's free run cut into consecutive windows (at least
+        :data:`N_BLOCKS` in all, see :func:`blocks`), NaN where the piece diverged.
     deriv_rmse : dict
         State -> RMSE of the fitted right-hand side against the derivative estimates.
     channels : list of str
@@ -232,10 +235,37 @@ class SetErrors:
     diverged: list = field(default_factory=list)
     nrmse: dict = field(default_factory=dict)
     messages: dict = field(default_factory=dict)
+    block_rmse: np.ndarray | None = None
 
     @property
     def n_diverged(self) -> int:
         return len(self.diverged)
+
+
+N_BLOCKS = 8
+"""Windows a set's free runs are cut into for :func:`block_scores` (one per piece when there
+are at least this many pieces): the spread of a score over them says how much of a
+difference between two models is one stretch of the data."""
+
+MIN_BLOCK = 5
+"""Samples a window holds at least."""
+
+
+def blocks(n: int, n_pieces: int) -> list[slice]:
+    """The windows of a piece of ``n`` samples in a set of ``n_pieces``: ``ceil(N_BLOCKS /
+    n_pieces)`` consecutive slices of (nearly) equal length, fewer where a piece is too short."""
+    k = max(1, min(-(-N_BLOCKS // max(n_pieces, 1)), n // MIN_BLOCK))
+    edges = np.linspace(0, n, k + 1).round().astype(int)
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def block_scores(err: SetErrors, scale: dict) -> np.ndarray:
+    """The selection score of each window of ``err``, shape (n_blocks,): the mean over states
+    of the window's RMSE / the state's training spread (NaN where the piece diverged)."""
+    if err.block_rmse is None or not len(err.block_rmse):
+        return np.zeros(0)
+    cols = [err.channels.index(s) for s in scale]
+    return np.mean(err.block_rmse[:, cols] / np.array([scale[s] for s in scale]), axis=1)
 
 
 def keeps_sign(values: np.ndarray, unit: str) -> bool:
@@ -250,16 +280,19 @@ def errors(pieces: list[Piece], runs: list[FreeRun], judge: Judge) -> SetErrors:
     states, outputs, units = judge.roles.states, judge.roles.outputs, judge.units
     channels = [*states, *outputs]
     case_rmse = np.full((len(pieces), len(channels)), np.nan)
-    true, pred = [], []
+    true, pred, block_rmse = [], [], []
     dsse, dn = np.zeros(len(states)), 0
     for i, (p, r) in enumerate(zip(pieces, runs)):
         if r.deriv_sse is not None:
             dsse += r.deriv_sse
             dn += p.n
+        windows = blocks(p.n, len(pieces))
         if not r.ok:
+            block_rmse += [np.full(len(channels), np.nan)] * len(windows)
             continue
         a, b = np.hstack([p.x_raw, p.y_raw]), np.hstack([r.x, r.y])
         case_rmse[i] = np.sqrt(np.mean((a - b) ** 2, axis=0))
+        block_rmse += [np.sqrt(np.mean((a[w] - b[w]) ** 2, axis=0)) for w in windows]
         true.append(a)
         pred.append(b)
     rmse, nrmse, smape = {}, {}, {}
@@ -282,7 +315,8 @@ def errors(pieces: list[Piece], runs: list[FreeRun], judge: Judge) -> SetErrors:
     deriv = {s: float(np.sqrt(dsse[j] / dn)) if dn else float("nan") for j, s in enumerate(states)}
     return SetErrors([p.name for p in pieces], [r.status for r in runs], rmse, smape, case_rmse, deriv, channels,
                      [p.name for p, r in zip(pieces, runs) if not r.ok], nrmse,
-                     {p.name: r.message for p, r in zip(pieces, runs) if not r.ok})
+                     {p.name: r.message for p, r in zip(pieces, runs) if not r.ok},
+                     np.array(block_rmse).reshape(-1, len(channels)))
 
 
 def score(err: SetErrors, scale: dict) -> float:

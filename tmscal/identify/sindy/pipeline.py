@@ -127,6 +127,11 @@ class SindyCandidate:
     def key(self) -> tuple:
         return self.selected.key
 
+    @property
+    def validation_blocks(self) -> np.ndarray:
+        """The score of each window of the selected models' validation free runs."""
+        return E.block_scores(self.selected.validation, self.scale)
+
     def ladder_row(self) -> dict:
         sel = self.selected
         return {"n_active_terms": sum(m.n_active for m in sel.models.values()), "n_diverged_validation": sel.validation.n_diverged,
