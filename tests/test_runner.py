@@ -28,8 +28,9 @@ def test_the_smallest_rung_within_the_tolerance_of_the_best_wins():
 
 def test_a_richer_rung_must_win_consistently_over_the_validation_windows():
     simple = Cand((0, 0.100, 3), np.full(8, 0.100))
-    # 12 % better pooled, but all of it on one window out of eight: one stretch of the data
-    lucky = Cand((0, 0.088, 9), np.array([0.02, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]))
+    # 12 % better pooled, but all of it on one window out of eight, and worse on another: one
+    # stretch of the data (mean log ratio 0.18, within its standard error 0.21)
+    lucky = Cand((0, 0.088, 9), np.array([0.02, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.12]))
     assert not decisively_better(lucky, simple)
     assert _parsimonious([(0, simple), (1, lucky)])[1] is simple
     # 12 % better on every window, with a little scatter: taken

@@ -224,10 +224,11 @@ LADDER_TOLERANCE = 0.05
 better: a difference that small between structures on one validation set is selection noise,
 and the simpler structure extrapolates more safely."""
 
-LADDER_T = 2.0
-"""And its gain must be consistent over the validation windows: the mean of the per-window log
-score ratios at least this many standard errors above 0 (a narrow win carried by one stretch
-of the validation data is not taken)."""
+LADDER_T = 1.0
+"""And its gain must stand out of the scatter over the validation windows: the mean of the
+per-window log score ratios at least this many standard errors above 0 (the one-standard-error
+rule of model selection, on paired windows: a win carried by one stretch of the validation
+data is not taken)."""
 
 
 def decisively_better(a, b) -> bool:

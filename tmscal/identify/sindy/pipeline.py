@@ -136,7 +136,8 @@ class SindyCandidate:
         sel = self.selected
         return {"n_active_terms": sum(m.n_active for m in sel.models.values()), "n_diverged_validation": sel.validation.n_diverged,
                 "validation_score": sel.score, "stage": ", ".join(sorted({o.stage for o in sel.options.values()})),
-                "validation_sim_rmse": dict(sel.validation.rmse), "input_lags_s": self.input_lags}
+                "validation_sim_rmse": dict(sel.validation.rmse), "input_lags_s": self.input_lags,
+                "validation_window_scores": [float(f"{v:.4g}") for v in self.validation_blocks]}
 
 
 @dataclass
