@@ -7,13 +7,12 @@ import pytest
 
 from tmscal.identify import evaluate as E
 from tmscal.identify.pieces import Piece, Roles
-from tmscal.identify.runner import LADDER_TOLERANCE, _parsimonious, decisively_better
+from tmscal.identify.runner import LADDER_TOLERANCE, _parsimonious
 
 
 @dataclass
 class Cand:
     key: tuple
-    validation_blocks: np.ndarray | None = None
 
 
 def test_the_smallest_rung_within_the_tolerance_of_the_best_wins():
@@ -24,22 +23,6 @@ def test_the_smallest_rung_within_the_tolerance_of_the_best_wins():
     assert c is best  # 20 % worse is not noise
     i, c = _parsimonious([(0, diverging), (1, Cand((1, 0.051, 5)))])
     assert c is diverging  # among equally diverging candidates too
-
-
-def test_a_richer_rung_must_win_consistently_over_the_validation_windows():
-    simple = Cand((0, 0.100, 3), np.full(8, 0.100))
-    # 12 % better pooled, but all of it on one window out of eight, and worse on another: one
-    # stretch of the data (mean log ratio 0.18, within its standard error 0.21)
-    lucky = Cand((0, 0.088, 9), np.array([0.02, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.12]))
-    assert not decisively_better(lucky, simple)
-    assert _parsimonious([(0, simple), (1, lucky)])[1] is simple
-    # 12 % better on every window, with a little scatter: taken
-    steady = Cand((0, 0.088, 9), 0.088 * np.array([1.02, 0.98, 1.01, 0.99, 1.0, 1.03, 0.97, 1.0]))
-    assert decisively_better(steady, simple)
-    assert _parsimonious([(0, simple), (1, steady)])[1] is steady
-    # fewer than three windows finite in both: the score alone decides
-    few = Cand((0, 0.088, 9), np.array([0.05, np.nan, np.nan]))
-    assert decisively_better(few, Cand((0, 0.100, 3), np.array([0.1, 0.1, np.nan])))
 
 
 def test_validation_windows_cut_each_piece_and_pool_to_the_piece_rmse():

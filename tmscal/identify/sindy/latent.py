@@ -258,6 +258,7 @@ def regressed(model: SindyModel, pieces: list[Piece]) -> SindyModel | None:
 def select(recipe, data, earlier: list, executor, progress):
     """The latent rung of ``recipe`` (``latent.n_states``) on the best of the ``earlier`` rungs'
     candidates: fitted on training, kept only where it beats its start on validation."""
+    from tmscal.identify import runner as RN
     from tmscal.identify.sindy import pipeline as P
 
     n = recipe.latent.n_states
@@ -265,10 +266,7 @@ def select(recipe, data, earlier: list, executor, progress):
     if not fitted:
         raise ConfigError("latent.n_states: the latent rung extends the best of the rungs fitted before it (with fewer "
                           "latent states); list it after them in [[ladder]]")
-    # the fit starts from the lower rung of least validation score (the best start it can have),
-    # not from the one the ladder would choose: whether the richer model is worth it is decided
-    # afterwards, by the ladder's rule over every rung (RN.decisively_better)
-    _, base = min(fitted, key=lambda item: item[1].key)
+    _, base = RN._parsimonious(fitted)
     if base.selected.kind != "global":
         raise ConfigError("latent.n_states: the best lower rung is a switched model set; latent states extend one global model")
     t0 = time.perf_counter()
