@@ -218,7 +218,9 @@ LADDER_TOLERANCE = 0.05
 """Rungs whose validation score is within this fraction of the best (with as few divergences)
 count as equally good, and the smallest of them wins: a difference that small between
 structures on one validation set is selection noise, and the simpler structure extrapolates
-more safely."""
+more safely. (Also asking the better rung's gain to stand out of its scatter over the
+validation windows, listed per rung as ``validation_window_scores``, was tried on the
+benchmark's stand-in recordings and chose worse models for test there.)"""
 
 
 def _parsimonious(fitted: list) -> tuple:
