@@ -138,6 +138,22 @@ def test_the_replay_replays_the_mesh_it_is_given(tree):
     assert m["replay"]["plant"]["hot"]["model_key"] == "model:plant:hot"
 
 
+def test_a_chain_starts_from_the_best_of_its_coarse_presolves(tree):
+    code, s = assess(tree, "solver.presolve_dt_s=4", "replay.full_box=false")
+    m = s["metrics"]
+    assert code == 0 and s["status"] == "ok", s["message"]
+    pre = m["presolves"]
+    # T = 40 s: N = 10 at 4 s (under the chain's first N = 20), from each start; T = 20 s: 5 intervals, none;
+    # the oracle's chains: none
+    assert set(pre) == {f"presolve:{head}:10:{start}" for head in ("40_20_hot", "40_20_cold") for start in ("case", "midpoint")}
+    assert all(v["status"] == "Solve_Succeeded" and v["intervals"] == 10 and v["iterations"] > 0 for v in pre.values())
+    for c in ("hot", "cold"):
+        best = min(("case", "midpoint"), key=lambda st: pre[f"presolve:40_20_{c}:10:{st}"]["objective"])
+        assert m["runs"][f"40_20_{c}"]["guess"] == f"presolve:40_20_{c}:10:{best} (primal-dual)"
+        assert m["runs"][f"40_40_{c}"]["guess"] == f"40_20_{c} (primal-dual)" and m["runs"][f"20_10_{c}"]["guess"] == "simulation"
+    assert m["solved_fraction"] == 1.0 and m["replay"]["trusted"]["hot"]["ratio"] == pytest.approx(1.0, abs=1e-5)
+
+
 @pytest.mark.parametrize("value", ["0", "-900", "900.5", "900.0", "true", '"900"'])
 def test_a_replay_mesh_that_is_no_whole_number_of_intervals_exits_2(tree, capsys, value):
     root, recipe = tree
@@ -197,3 +213,21 @@ def test_chains_put_the_long_horizons_first_and_refine_within_a_horizon():
     flat = _chains(jobs, continuation=False)
     assert all(len(c) == 1 and c[0].source is None for c in flat) and flat[0][0].key == "1800_1800_hot"
     assert sorted(j.key for c in flat for j in c) == sorted(by)  # nothing dropped
+
+
+def test_the_replay_integrates_the_plant_with_its_own_substeps_where_one_rk4_step_leaves_its_domain():
+    from tmscal.control.ocp import Bounds, operating_points
+    from tmscal.ocp_assessment import replay_substeps
+    from tmscal.plants.registry import plant_model
+
+    plant = plant_model("bev", None)
+    x0 = np.r_[np.full(8, 35.0), 0.08, 0.26, 0.52, 2286.0, 3482.0]  # the hot case's start
+    d = np.array([[35.0, 60.0, 40.0, 10.0]] * 2)
+    u = np.array([[0.08, 0.26, 0.52, 0.0, 3482.0]] * 2)  # the ED pump commanded off: the full box's lower bound
+    # one RK4 step of 2 s is inside the stability region (the lag's λ = -1/1.5 s), but its last stage
+    # evaluates the pump at 2286 - 2·2286/1.5·(1 - ...) < 0 rpm, where the plant's flows are NaN
+    assert simulate(plant, np.array([0.0, 2.0]), x0, u, d, method="rk4", substeps=1).status != "ok"
+    m = replay_substeps(plant, 2.0, operating_points(plant, x0, d[0], Bounds.of_model(plant)))
+    assert m == 4  # the plant's own 2 per 1 s sample
+    sim = simulate(plant, np.array([0.0, 2.0]), x0, u, d, method="rk4", substeps=m)
+    assert sim.status == "ok" and np.all(np.isfinite(sim.x))

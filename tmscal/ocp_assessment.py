@@ -110,6 +110,17 @@ class SolverSpec(Section):
     continuation: bool = Field(
         default=True, description="solve each horizon's N in ascending order, each from the previous N's optimum "
                                   "interpolated (else every run from a simulation)")
+    presolve_dt_s: float = Field(
+        default=10.0, ge=0, description="each chain first solves its horizon on a coarse mesh of intervals this long "
+                                        "(when that has >= 10 intervals and fewer than the chain's first run), from "
+                                        "each of `starts`; the best optimum starts the chain. 0: no presolve")
+    starts: list[Literal["case", "midpoint"]] = Field(
+        default_factory=lambda: ["case", "midpoint"], min_length=1,
+        description="the presolve's initial points: a simulation with the case's inputs held, or with every input "
+                    "at the middle of its box")
+    presolve_max_iter: int = Field(
+        default=200, ge=1, description="IPOPT iterations a presolve may take; one that does not solve is counted and "
+                                       "warned, and its chain starts from the other start's optimum or a simulation")
     compile: bool = Field(default=True, description="compile the per-interval functions to C (cached)")
     scale: bool = True
 
@@ -222,8 +233,10 @@ class SolveJob:
     compile: bool
     scale: bool
     hessian: str = "exact"
-    source: str | None = None  # the key of the job (earlier in its chain) whose optimum is the initial point
+    source: str | tuple | None = None  # the key of the job (earlier in its chain) whose optimum is the initial
+    # point; a tuple of keys: the solved one of them with the lowest objective (a multi-start presolve)
     deadline: float = math.inf
+    start: str = "case"  # without a source: a simulation with the case's inputs held, or the box's "midpoint"
 
 
 @dataclass
@@ -268,7 +281,9 @@ def run_job(job: SolveJob, source: tuple[SolveJob, OCPResult] | None = None) -> 
               scale=job.scale, hessian=job.hessian, options={**job.options, "max_wall_time": max(1.0, left)}, jit=job.compile)
     args = (job.x0, job.d, job.r, job.u_prev)
     if source is None:
-        res, guess = ocp.solve(*args, guess_inputs=job.u_prev), "simulation"
+        mid = job.start == "midpoint"
+        res = ocp.solve(*args, guess_inputs=0.5 * (job.bounds.u_lo + job.bounds.u_hi) if mid else job.u_prev)
+        guess = "simulation, inputs at the box midpoint" if mid else "simulation"
     elif source[0].box == job.box:
         res, guess = ocp.solve(*args, warm_start=ocp.warm_start_from(source[1], job.d)), f"{source[0].key} (primal-dual)"
     else:
@@ -284,10 +299,13 @@ def run_job(job: SolveJob, source: tuple[SolveJob, OCPResult] | None = None) -> 
 
 def run_chain(chain: list[SolveJob]) -> list[SolveOutcome]:
     """Solve a chain's jobs in order, each from its ``source`` job's optimum if that solved
-    (continuation over meshes and horizons, :func:`run_job`), else from a simulation."""
+    (continuation over meshes and horizons, :func:`run_job`; of several sources, the solved one with
+    the lowest objective), else from a simulation."""
     out, solved = [], {}
     for job in chain:
-        src = solved.get(job.source)
+        keys = job.source if isinstance(job.source, tuple) else (job.source,)
+        cands = [solved[k] for k in keys if k in solved]
+        src = min(cands, key=lambda c: c[1].objective) if cands else None
         o, res = run_job(job, (src[0], src[1]) if src else None)
         out.append(o)
         if o.status == "Solve_Succeeded":
@@ -434,6 +452,10 @@ def assess(recipe: OCPRecipe, ctx) -> Assessment:
 
     jobs = _jobs(recipe, ms, ps, cost, cases, names, r_vec)
     chains = _chains(jobs, recipe.solver.continuation)
+    if recipe.solver.continuation and recipe.solver.presolve_dt_s > 0:
+        chains = _with_presolves(chains, recipe, _job_maker(recipe, cost, cases, r_vec),
+                                 {"sweep": ms, "model": ms, "oracle": ps})
+        jobs = jobs + [j for c in chains for j in c if j.role == "presolve"]
     t0 = time.time()
     deadline = t0 + recipe.sweep.budget_s
     for j in jobs:
@@ -452,13 +474,13 @@ def assess(recipe: OCPRecipe, ctx) -> Assessment:
     return out
 
 
-def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: list[str], r_vec) -> list[SolveJob]:
+def _job_maker(recipe, cost: Cost, cases: list[Case], r_vec):
+    """``job(key, role, case_name, box, setup, T, N) -> SolveJob``."""
     by_name = {c.name: c for c in cases}
     opts = dict(recipe.solver.ipopt)
-    jobs = []
 
-    def job(key, role, case, box, setup: Setup, T, N):
-        m = setup.model
+    def job(key, role, case_name, box, setup: Setup, T, N):
+        m, case = setup.model, by_name[case_name]
         x0, u0 = case.x0(m), case.inputs(m)
         d = case.disturbances(m, T / N, N)
         b = setup.bounds[box]
@@ -466,9 +488,16 @@ def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: li
                         operating_points(m, x0, d[0], b), opts, recipe.solver.compile, recipe.solver.scale,
                         recipe.solver.hessian)
 
+    return job
+
+
+def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: list[str], r_vec) -> list[SolveJob]:
+    job = _job_maker(recipe, cost, cases, r_vec)
+    jobs = []
+
     mode = recipe.bounds.mode
     for T, N, c in _sweep_keys(recipe.sweep, names):
-        jobs.append(job(run_key(T, N, c), "sweep", by_name[c], mode, ms, T, N))
+        jobs.append(job(run_key(T, N, c), "sweep", c, mode, ms, T, N))
     if recipe.replay.enabled:
         T, N = recipe.replay.horizon, recipe.replay.intervals
         boxes = ["trusted", "plant"] if recipe.replay.full_box else [mode]
@@ -476,8 +505,8 @@ def _jobs(recipe, ms: Setup, ps: Setup, cost: Cost, cases: list[Case], names: li
         for c in names:
             for box in boxes:
                 if box != mode or run_key(T, N, c) not in have:
-                    jobs.append(job(f"model:{box}:{c}", "model", by_name[c], box, ms, T, N))
-                jobs.append(job(f"oracle:{box}:{c}", "oracle", by_name[c], box, ps, T, N))
+                    jobs.append(job(f"model:{box}:{c}", "model", c, box, ms, T, N))
+                jobs.append(job(f"oracle:{box}:{c}", "oracle", c, box, ps, T, N))
     return jobs
 
 
@@ -524,24 +553,62 @@ def _chains(jobs: list[SolveJob], continuation: bool) -> list[list[SolveJob]]:
     return chains[costliest:costliest + 1] + chains[:costliest] + chains[costliest + 1:]
 
 
+def presolve_intervals(T: float, dt: float) -> int | None:
+    """The presolve's ``N`` for a horizon ``T`` at intervals of about ``dt`` (None: under 10 intervals)."""
+    Nc = int(round(T / dt)) if dt > 0 else 0
+    return Nc if Nc >= 10 else None
+
+
+def _with_presolves(chains: list[list[SolveJob]], recipe, make, setups: dict) -> list[list[SolveJob]]:
+    """Each chain with a multi-start presolve in front (:attr:`SolverSpec.presolve_dt_s`): its first
+    job's OCP on a coarse mesh, once per start of :attr:`SolverSpec.starts`, and the first job
+    started from the best of them (primal-dual). Measured (the bev-sindy model, T = 1800 s, hot):
+    the from-simulation optimum switches V2 at 330 s (46915), the box midpoint's at 470 s (46772);
+    a fine mesh continued from the first walks its switch one interval at a time (289 iterations at
+    N = 900), from the second it needs 22. Cold, neither start solves at 10 s in 460-650 iterations
+    (hence ``presolve_max_iter``), and the chain starts from a simulation as before."""
+    dt = recipe.solver.presolve_dt_s
+    out = []
+    for chain in chains:
+        head = chain[0]
+        Nc = presolve_intervals(head.T, dt)
+        # not the oracle's chains: the plant's presolve is unmeasured and needs its own compiled sub-steps
+        if Nc is None or Nc >= head.N or head.source is not None or head.role == "oracle":
+            out.append(chain)
+            continue
+        pre = []
+        for start in recipe.solver.starts:
+            p = make(f"presolve:{head.key}:{Nc}:{start}", "presolve", head.case, head.box, setups[head.role], head.T, Nc)
+            p.start = start
+            p.options = {**p.options, "max_iter": recipe.solver.presolve_max_iter}
+            pre.append(p)
+        head.source = tuple(p.key for p in pre)
+        out.append(pre + chain)
+    return out
+
+
 def _warm_compile(recipe, ms: Setup, ps: Setup, cost: Cost, cases, model, plant) -> tuple[float, str]:
     """Build one small OCP per model and sub-step count with compilation on, so the compiled
     per-interval functions are in the cache before the solves start."""
     if not recipe.solver.compile:
         return 0.0, "the per-interval functions run in CasADi's virtual machine (solver.compile = false)"
     t0 = time.time()
-    dts = set()
+    dts, pre = set(), set()  # the meshes of every solve; the presolves' (the model's only, _with_presolves)
+    horizons = [T for T, _, _ in _sweep_keys(recipe.sweep, [cases[0].name])]
     for T, N, _ in _sweep_keys(recipe.sweep, [cases[0].name]):
         dts.add(T / N)
     if recipe.replay.enabled:
         dts.add(recipe.replay.horizon / recipe.replay.intervals)
+        horizons.append(recipe.replay.horizon)
+    if recipe.solver.continuation:
+        pre = {T / Nc for T in horizons if (Nc := presolve_intervals(T, recipe.solver.presolve_dt_s))}
     notes, seen = [], set()
     for setup in (ms, ps):
         m = setup.model
         x0 = cases[0].x0(m)
         for box in ("trusted", "plant"):
             b = setup.bounds[box]
-            for dt in sorted(dts):
+            for dt in sorted(dts | pre if setup is ms else dts):
                 d = cases[0].disturbances(m, dt, 1)
                 ocp = OCP(m, horizon=dt, intervals=1, cost=cost, bounds=b, substep_points=operating_points(m, x0, d[0], b),
                           scale=recipe.solver.scale, hessian=recipe.solver.hessian, jit=True)
@@ -572,6 +639,13 @@ def _replays(a: Assessment) -> dict:
     return out
 
 
+def replay_substeps(plant: Model, dt: float, points) -> int:
+    """RK4 sub-steps per replayed interval ``dt``: the eigenvalues' choice (:func:`choose_ocp_substeps`)
+    or the plant's own ``meta["substeps"]`` per 1 s sample times ``dt``, whichever is more."""
+    own = plant.meta.get("substeps")
+    return max(choose_ocp_substeps(plant, dt, points).substeps, math.ceil(float(own) * dt - 1e-9) if own else 1)
+
+
 def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T: float, N: int) -> dict:
     plant, model, cost = a.plant, a.model_setup.model, a.cost
     dt = T / N
@@ -582,13 +656,20 @@ def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T
     idx = [plant.output_names.index(n) for n in cost.track]
 
     row = {"model_status": mo.status, "oracle_status": oo.status, "model_key": mo.key, "oracle_key": oo.key,
-           "horizon_s": T, "intervals": N, "dt_s": dt}
+           "horizon_s": T, "intervals": N, "dt_s": dt,
+           **{f"{who}_{k}": v for who, o in (("model", mo), ("oracle", oo))
+              for k, v in (("iterations", o.iterations if not o.skipped else None),
+                           ("solve_s", o.solve_s if not o.skipped else None), ("guess", o.guess or None))}}
     full = a.plant_setup.bounds["plant"]
     s = cost.input_scale(plant, full.u_lo, full.u_hi)
 
-    # RK4 sub-steps stable over the whole input box, not only at the start (inputs change)
+    # RK4 sub-steps stable over the whole input box, not only at the start (inputs change), and at
+    # least the plant's own per second (its meta "substeps"): the eigenvalues allow one step of 2 s,
+    # but a pump commanded off then takes RK4's last stage to a negative speed (2286 rpm, lag 1.5 s:
+    # -84 rpm), where the plant's flows are NaN (measured: T_7 at t = 2 s under the full box's optimum)
     x0p = case.x0(plant)
-    m_sub = choose_ocp_substeps(plant, dt, operating_points(plant, x0p, d[0], full)).substeps
+    m_sub = replay_substeps(plant, dt, operating_points(plant, x0p, d[0], full))
+    row["plant_substeps"] = m_sub
 
     def on_plant(U):
         sim = simulate(plant, t, x0p, np.vstack([U, U[-1:]]), d, method="rk4", substeps=m_sub)
@@ -675,6 +756,10 @@ def metrics(a: Assessment) -> dict:
                                             "worst_gap_K": ch.worst_gap.max_gap_to_plant if ch.worst_gap else None,
                                             "worst_gap_channel": ch.worst_gap.gap_channel if ch.worst_gap else None}
                                for (c, b), ch in a.checks.items()}}
+    out["presolves"] = {j.key: {"status": a.outcomes[j.key].status, "start": j.start, "horizon_s": j.T, "intervals": j.N,
+                                "iterations": a.outcomes[j.key].iterations, "solve_s": a.outcomes[j.key].solve_s,
+                                "objective": a.outcomes[j.key].objective}
+                        for j in a.jobs if j.role == "presolve"}
     if a.replay:
         out["replay"] = {box: {c: {k: v for k, v in row.items() if not k.startswith("_")} for c, row in rows.items()}
                          for box, rows in a.replay.items()}
@@ -695,10 +780,16 @@ def warnings_of(a: Assessment, m: dict, ctx) -> None:
     if acceptable:
         ctx.warn("ocp_acceptable", f"{len(acceptable)} runs stopped at IPOPT's acceptable level, not its tolerance: "
                  f"{', '.join(acceptable)}", degrades=False)
-    extra = [o for o in a.outcomes.values() if not o.key[0].isdigit() and not o.success]
+    extra = [o for o in a.outcomes.values() if not o.key[0].isdigit() and not o.key.startswith("presolve:")
+             and not o.success]
     if extra:
         ctx.warn("replay_solve_failed", "replay solves that did not solve: "
                  + ", ".join(f"{o.key} ({o.status})" for o in extra))
+    pre = [f"{k} ({v['status']})" for k, v in m.get("presolves", {}).items() if v["status"] != "Solve_Succeeded"]
+    if pre:
+        # a failed start only costs time: its chain starts from the other start's optimum, or from a simulation
+        ctx.warn("ocp_presolve_failed", f"{len(pre)} of {len(m['presolves'])} coarse presolves did not solve: "
+                 + ", ".join(pre), degrades=False)
     for box, rows in (a.replay or {}).items():
         for c, row in rows.items():
             if row.get("ratio") is None and row.get("note"):

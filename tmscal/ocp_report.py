@@ -134,8 +134,16 @@ def _sweep(doc, a: Assessment, m: dict) -> None:
                                    "max input std / range", "T_bat end [°C]", "T_bat end, constant inputs [°C]",
                                    "initial point"], rows,
                           note=f"Hessian: {r.solver.hessian}; initial point: a simulation with the case's inputs held, "
-                               "or the named run's optimum interpolated onto this mesh (continuation)"))
+                               "or the named run's optimum interpolated onto this mesh (continuation, from a presolve: see Presolves)"))
     s.tables.append(Table("Statuses", ["status", "runs"], sorted(m["status_counts"].items())))
+    if m.get("presolves"):
+        s.tables.append(Table(
+            "Presolves", ["presolve", "start", "T [s]", "N", "status", "iterations", "solve [s]", "objective [K²·s]"],
+            [[k, v["start"], v["horizon_s"], v["intervals"], v["status"], v["iterations"], v["solve_s"], v["objective"]]
+             for k, v in m["presolves"].items()],
+            note=f"each chain's first run starts from the best of its coarse presolves (Δt ≈ {r.solver.presolve_dt_s:g} s, "
+                 f"starts: {', '.join(r.solver.starts)}): the OCP has several local optima (measured: the hot T = 1800 s "
+                 "problem's V2 switch at 330 s from the case's inputs, 470 s from the box midpoint, objectives 0.3 % apart)"))
 
 
 def _traj_figure(a: Assessment, o, case: str, T: float, title: str) -> LineFigure:
@@ -248,6 +256,7 @@ def _settings(doc, a: Assessment, m: dict) -> None:
         "Solver settings",
         "IPOPT with an exact Hessian of the Lagrangian, assembled with the constraint Jacobian and the objective gradient "
         "from per-interval CasADi functions; states, inputs and constrained outputs scaled to [0, 1] over their bounds; the "
-        "initial guess a simulation with the case's initial inputs held; each run's max_wall_time the budget left.",
+        "initial guess a simulation with the case's initial inputs held, or a coarser or presolved optimum (continuation); each "
+        "run's max_wall_time the budget left.",
         f"Compilation: {a.compile_note}.")
     s.tables.append(Table("IPOPT options", ["option", "value"], [[k, str(v)] for k, v in opts.items()]))
