@@ -215,9 +215,8 @@ def test_chains_put_the_long_horizons_first_and_refine_within_a_horizon():
     assert sorted(j.key for c in flat for j in c) == sorted(by)  # nothing dropped
 
 
-def test_the_replay_integrates_the_plant_with_its_own_substeps_where_one_rk4_step_leaves_its_domain():
-    from tmscal.control.ocp import Bounds, operating_points
-    from tmscal.ocp_assessment import replay_substeps
+def test_the_plant_is_integrated_with_its_own_substeps_where_one_rk4_step_leaves_its_domain():
+    from tmscal.control.ocp import Bounds, choose_ocp_substeps, operating_points
     from tmscal.plants.registry import plant_model
 
     plant = plant_model("bev", None)
@@ -227,7 +226,8 @@ def test_the_replay_integrates_the_plant_with_its_own_substeps_where_one_rk4_ste
     # one RK4 step of 2 s is inside the stability region (the lag's λ = -1/1.5 s), but its last stage
     # evaluates the pump at 2286 - 2·2286/1.5·(1 - ...) < 0 rpm, where the plant's flows are NaN
     assert simulate(plant, np.array([0.0, 2.0]), x0, u, d, method="rk4", substeps=1).status != "ok"
-    m = replay_substeps(plant, 2.0, operating_points(plant, x0, d[0], Bounds.of_model(plant)))
-    assert m == 4  # the plant's own 2 per 1 s sample
+    choice = choose_ocp_substeps(plant, 2.0, operating_points(plant, x0, d[0], Bounds.of_model(plant)))
+    m = choice.substeps
+    assert m == 4 and "own 2 RK4 steps per second" in choice.reason  # the plant's own 2 per 1 s sample
     sim = simulate(plant, np.array([0.0, 2.0]), x0, u, d, method="rk4", substeps=m)
     assert sim.status == "ok" and np.all(np.isfinite(sim.x))

@@ -639,13 +639,6 @@ def _replays(a: Assessment) -> dict:
     return out
 
 
-def replay_substeps(plant: Model, dt: float, points) -> int:
-    """RK4 sub-steps per replayed interval ``dt``: the eigenvalues' choice (:func:`choose_ocp_substeps`)
-    or the plant's own ``meta["substeps"]`` per 1 s sample times ``dt``, whichever is more."""
-    own = plant.meta.get("substeps")
-    return max(choose_ocp_substeps(plant, dt, points).substeps, math.ceil(float(own) * dt - 1e-9) if own else 1)
-
-
 def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T: float, N: int) -> dict:
     plant, model, cost = a.plant, a.model_setup.model, a.cost
     dt = T / N
@@ -668,7 +661,7 @@ def _replay_one(a: Assessment, case: Case, mo: SolveOutcome, oo: SolveOutcome, T
     # but a pump commanded off then takes RK4's last stage to a negative speed (2286 rpm, lag 1.5 s:
     # -84 rpm), where the plant's flows are NaN (measured: T_7 at t = 2 s under the full box's optimum)
     x0p = case.x0(plant)
-    m_sub = replay_substeps(plant, dt, operating_points(plant, x0p, d[0], full))
+    m_sub = choose_ocp_substeps(plant, dt, operating_points(plant, x0p, d[0], full)).substeps
     row["plant_substeps"] = m_sub
 
     def on_plant(U):

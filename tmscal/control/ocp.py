@@ -303,7 +303,8 @@ def operating_points(model: Model, x0, d0, bounds: Bounds) -> list[tuple[str, np
 
 
 def choose_ocp_substeps(model: Model, dt: float, points) -> SubstepChoice:
-    """The fewest RK4 sub-steps per interval ``dt`` stable (with margin) at every point."""
+    """The fewest RK4 sub-steps per interval ``dt`` stable (with margin) at every point, and at
+    least the model's own (``meta["substeps"]`` per second, a plant's integration need)."""
     best, where, lam_max = 1, "", 0.0
     for label, x, u, d in points:
         lam = eigenvalues(model, x, u, d)
@@ -315,6 +316,14 @@ def choose_ocp_substeps(model: Model, dt: float, points) -> SubstepChoice:
     reason = (f"M = {best}: the fewest RK4 steps of Δt/M for which every eigenvalue λ of df/dx stays inside RK4's "
               f"stability region (with margin 0.8) at {len(points)} points of the input box (max |λ| = {lam_max:.3g} 1/s"
               f"{', at ' + where if where else ''}); Δt = {dt:g} s")
+    own = model.meta.get("substeps")
+    floor = math.ceil(float(own) * dt - 1e-9) if own else 1
+    if floor > best:
+        # a stable step can still overshoot at an RK4 stage: a pump lag commanded off passes below
+        # 0 rpm at the last stage of a 2 s step, where the BEV plant's flows are NaN
+        reason = (f"M = {floor}: the model's own {own:g} RK4 steps per second (meta substeps; the eigenvalues alone "
+                  f"allow {best}: max |λ| = {lam_max:.3g} 1/s); Δt = {dt:g} s")
+        best = floor
     return SubstepChoice(best, dt, lam_max, where, reason)
 
 
