@@ -184,3 +184,21 @@ def test_nmpc_passes_the_tail_linearised_at_its_plan_end_with_the_previewed_dist
     assert phi == pytest.approx(phi_by_hand(-a - 3 * b * x0**2, tau), rel=1e-9)
     assert d_tail == pytest.approx(np.sqrt(np.mean(d_prev[:N, 0] ** 2)), rel=1e-12)  # the horizon's rms, sign of its mean
     assert ctrl.info()["tail_failed"] == 0
+
+
+def test_blas_threads_cover_scipys_own_openblas_loaded_later():
+    """`validate` runs recipes under `blas_threads()`; SciPy's linear algebra (the NMPC tail's expm)
+    brings a second OpenBLAS that a limit set before it loads does not cover (run in a fresh
+    interpreter, where nothing has loaded scipy.linalg yet)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; from tmscal.cli.common import blas_threads; assert 'scipy.linalg' not in sys.modules\n"
+            "with blas_threads():\n"
+            "    import scipy.linalg; from threadpoolctl import threadpool_info\n"
+            "    print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "OPENBLAS_NUM_THREADS": "", "TMSCAL_BLAS_THREADS": "1"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[1]"

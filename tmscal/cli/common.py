@@ -111,7 +111,13 @@ def blas_threads():
     OpenBLAS's threads on a 2-core machine that also runs other work, an SVD of a 9000 × 44
     Jacobian took 1.17 s instead of 0.046 s on one thread, and ``--jobs`` already runs
     processes in parallel.
+
+    The limit covers only the BLAS libraries loaded when it is set, and SciPy's linear algebra
+    brings its own OpenBLAS (loaded with :mod:`scipy.linalg`): it is imported first. Without it
+    the NMPC's per-solve ``expm`` ran on OpenBLAS threads whose spinning took the second core from
+    the solver: 134 ms median step against 64 ms with it (hot bev-nmpc nmpc, 240 s, load 4-6).
     """
+    import scipy.linalg  # noqa: F401  (its OpenBLAS, so that the limit covers it)
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=int(os.environ.get(BLAS_THREADS_ENV, "1")), user_api="blas")
