@@ -344,18 +344,19 @@ def test_engine_store_versions_never_overwrite(tmp_path, capsys):
 def test_validation_free_run_is_judged_by_the_shared_divergence_rule(transients):
     import pandas as pd
 
-    from tmscal.identify.greybox.pipeline import _validate, judge
+    from tmscal.identify.greybox.pipeline import _validate, as_piece, judge
 
     u, d, y = transients[0]
     fr = pd.DataFrame({"t": np.arange(len(u), dtype=float), **dict(zip(D.INPUTS, u.T)), **dict(zip(D.DISTURBANCES, d.T)),
                        **{k: y[k] for k in D.OUTPUTS}})
-    jd = judge([fr])
+    own = as_piece(fr, "own data")
+    jd = judge([own])
     span = fr["T_eng_out_c"].max() - fr["T_eng_out_c"].min()
     assert jd.bounds["T_eng_out_c"].upper == pytest.approx(fr["T_eng_out_c"].max() + span)
-    good = _validate(MODEL, fr, "own data", jd)
+    good = _validate(MODEL, fr, own, jd)
     assert good.status == "ok" and max(good.rmse.values()) < 1e-9  # its own noise-free data, from its steady state
     hot = D.greybox_model({**TRUE, "a0_1": 40 * TRUE["a0_1"]})  # far more heat than the data saw: the coolant runs away
-    bad = _validate(hot, fr, "hot engine", jd)
+    bad = _validate(hot, fr, own, jd)
     assert bad.status == "diverged" and "left its bounds" in bad.message and np.isnan(bad.rmse["T_eng_out_c"])
 
 

@@ -379,23 +379,30 @@ def identify(recipe: GreyboxRecipe, *, store_dir=None, progress=None) -> Greybox
                           f"{before:.3g} K from the components, {after:.3g} K fitted together"] + f.identifiability.findings()
             s.detail = {"rms_before_K": before, "rms_after_K": after}
         two_step = dict(run.params)
-        jd = judge([frame(i) for i in sorted({*steady_cases, *transient_cases, *validation_cases})])
+        pieces: dict[int, Piece] = {}  # each record as a Piece, cut once for the judge, free runs and baselines
+
+        def piece(i: int) -> Piece:
+            if i not in pieces:
+                pieces[i] = as_piece(frame(i), ds.cases[i].get("label", str(i)))
+            return pieces[i]
+
+        fitted_on = sorted({*steady_cases, *transient_cases})
+        jd = judge([piece(i) for i in sorted({*fitted_on, *validation_cases})])
         refine_info = None
         if recipe.refine.enabled:
-            refine_info = _refine(recipe, ds, run, two_step, frame, jd)
+            refine_info = _refine(recipe, ds, run, two_step, frame, piece, jd)
         advance(1)
 
         model = D.greybox_model({k: v for k, v in run.params.items() if k in D.PARAMS})
         model.meta.update({"identified_from": ds.name, "recipe": recipe.name, "kind": "greybox",
                            "fluids": recipe.fluids.model_dump(), "refined": bool(refine_info and refine_info["kept"])})
         t0 = time.perf_counter()
-        validation = [_validate(model, frame(i), ds.cases[i].get("label", str(i)), jd) for i in validation_cases]
+        validation = [_validate(model, frame(i), piece(i), jd) for i in validation_cases]
         for v in validation:
             if v.status != "ok":
                 run.warn("validation_diverged", f"the identified plant diverged on validation case {v.name}: {v.message}")
         run.steps.append(Step("validation", wall_s=time.perf_counter() - t0, detail={"n_cases": len(validation)}))
-        simple = baselines([as_piece(frame(i), "") for i in sorted({*steady_cases, *transient_cases})],
-                           [as_piece(frame(i), v.name) for i, v in zip(validation_cases, validation)], ROLES)
+        simple = baselines([piece(i) for i in fitted_on], [piece(i) for i in validation_cases], ROLES)
         advance(1)
 
     prov = ds.provenance.get("plant_params")
@@ -443,16 +450,17 @@ def as_piece(fr, name: str) -> Piece:
                  t_start=float(t[0]))
 
 
-def judge(frames: list) -> Judge:
+def judge(pieces: list[Piece]) -> Judge:
     """The divergence judge of a grey-box run: each measured temperature's bounds from the records
-    the plant is identified and validated on (:func:`~tmscal.identify.evaluate.divergence_bounds`),
-    the same rule as every identify kind."""
+    (:func:`as_piece`) the plant is identified and validated on
+    (:func:`~tmscal.identify.evaluate.divergence_bounds`), the same rule as every identify kind."""
     units = dict.fromkeys(D.TEMPERATURES, "degC")
-    return Judge(ROLES, units, divergence_bounds([as_piece(fr, "") for fr in frames], ROLES, units), initial="raw")
+    return Judge(ROLES, units, divergence_bounds(pieces, ROLES, units), initial="raw")
 
 
-def _validate(model: Model, fr, name: str, jd: Judge) -> ValidationRun:
-    piece = as_piece(fr, name)
+def _validate(model: Model, fr, piece: Piece, jd: Judge) -> ValidationRun:
+    """The identified plant's free run over record ``fr`` (``piece``: the same record, :func:`as_piece`)."""
+    name = piece.name
     x0 = initial_state(D.params_of(model), fr)
     # a free run diverges when what is measured leaves its range, not when a state the rig does
     # not measure (a heater coil at a trickle of flow) passes the model's nominal bound
@@ -528,7 +536,7 @@ def _quasi_steady_states(params: dict, fr) -> np.ndarray:
     return X
 
 
-def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, jd: Judge) -> dict:
+def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, piece, jd: Judge) -> dict:
     """Refine every free parameter on segment simulation error; keep the result per ``refine.prefer``."""
     from tmscal.identify.estimate import Case, estimate
 
@@ -555,8 +563,8 @@ def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, jd: Jud
                        n_segments=spec.n_segments, seed=recipe.seed, max_iter=spec.max_iter, ridge=spec.ridge,
                        substeps=D.SUBSTEPS, what="greybox refinement")
         refined = {**two_step, **dict(zip(free, res.p))}
-        before = _training_error(two_step, cases_idx, frame, jd)
-        after = _training_error(refined, cases_idx, frame, jd)
+        before = _training_error(two_step, cases_idx, frame, piece, jd)
+        after = _training_error(refined, cases_idx, frame, piece, jd)
         keep = res.success and (spec.prefer == "refined" or after < before)
         info = {"kept": bool(keep), "result": res.to_dict(), "free": free, "training_rmse_before_K": before,
                 "training_rmse_after_K": after, "refined": refined}
@@ -575,12 +583,12 @@ def _refine(recipe: GreyboxRecipe, ds, run: _Run, two_step: dict, frame, jd: Jud
     return info
 
 
-def _training_error(params: dict, cases_idx, frame, jd: Judge) -> float:
+def _training_error(params: dict, cases_idx, frame, piece, jd: Judge) -> float:
     """Mean RMSE (K) of the two engine outlets in free runs over records ``cases_idx`` (inf if one diverges)."""
     model = D.greybox_model({k: v for k, v in params.items() if k in D.PARAMS})
     errs = []
     for i in cases_idx:
-        v = _validate(model, frame(i), str(i), jd)
+        v = _validate(model, frame(i), piece(i), jd)
         errs += [v.rmse["T_eng_out_c"], v.rmse["T_eng_out_o"]]
     errs = np.asarray(errs)
     return float(np.mean(errs)) if np.all(np.isfinite(errs)) else float("inf")
