@@ -146,7 +146,18 @@ def test_bad_controller_tables_are_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="controllers.thermostat: type 'bang_bang' is not one of pi, thermostat, mpc, nmpc"):
         load_recipe(p, "validate")
     p.write_text(RECIPE.replace("prediction_steps = 30", "prediction_steps = 30\nhorizon = 4"))
-    with pytest.raises(ConfigError, match="horizon"):
+    with pytest.raises(ConfigError, match=r"\[controllers\.mpc\]: unknown key 'horizon' \(allowed there: type, "):
+        load_recipe(p, "validate")
+
+
+def test_an_unknown_drive_cycle_is_refused_when_the_recipe_loads_not_inside_a_loop(tmp_path):
+    p = tmp_path / "bad.toml"
+    drive = RECIPE.replace('kind = "schedule"\nduration_s = 300\ndt = 1.0\n', 'kind = "drive"\nname = "nedc"\nambient = 25.0\n')
+    p.write_text(drive.replace("disturbances = { Q = [[0, 10.0], [150, 16.0]], T_cool = 30.0, T_amb = 25.0 }\n", ""))
+    with pytest.raises(ConfigError, match="unknown drive cycle 'nedc'; shipped cycles: wltc_class3b, hetv_tracked"):
+        load_recipe(p, "validate")
+    p.write_text(RECIPE.replace("cycle = { disturbances", 'cycle = { kind = "drive", name = "ftp75", ambient = 25.0, disturbances'))
+    with pytest.raises(ConfigError, match=r"\[conditions\.heavy\.cycle\]: .*unknown drive cycle 'ftp75'"):
         load_recipe(p, "validate")
 
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Union
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from tmscal.closedloop import ClosedLoopResult, Cycle, run_closed_loop
 from tmscal.control import factory
@@ -56,6 +56,7 @@ from tmscal.errors import ConfigError
 from tmscal.loop_metrics import MetricSpec, check_metrics, evaluate
 from tmscal.models.protocol import Model
 from tmscal.recipes import Recipe, Section, register
+from tmscal.tomlfiles import explain
 
 
 # --- sections ----------------------------------------------------------------------------------
@@ -81,6 +82,15 @@ class DriveCycleSection(Section):
     shift: int = Field(default=0, ge=0, description="rotate the cycle by this many samples")
     aux_kW: float = Field(default=1.5, ge=0, description="auxiliary electrical load (HVAC, 12 V)")
     ambient: float | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _shipped(cls, v):
+        from tmscal.plants.cycles import CYCLES
+
+        if v not in CYCLES:
+            raise ValueError(f"unknown drive cycle {v!r}; shipped cycles: {', '.join(CYCLES)}")
+        return v
 
 
 class ScheduleCycleSection(Section):
@@ -156,7 +166,10 @@ class ClosedLoopRecipe(Recipe):
         if not v:
             raise ValueError("name at least one controller: [controllers.NAME] with type = ...")
         for name, table in v.items():
-            factory.parse_spec(name, table)
+            try:
+                factory.parse_spec(name, table)
+            except ValidationError as exc:  # name the table: the error's keys are relative to it
+                raise ValueError(f"[controllers.{name}]: {explain(exc, factory.SPECS[table['type']])}") from None
         return v
 
     @model_validator(mode="after")
@@ -167,6 +180,13 @@ class ClosedLoopRecipe(Recipe):
         bad = [c for c in self.compare if c not in self.controllers]
         if bad:
             raise ValueError(f"compare names {bad}, which are not controllers ({list(self.controllers)})")
+        for name, cond in self.conditions.items():
+            data = {**self.cycle.model_dump(), **cond.cycle}
+            section = DriveCycleSection if data.get("kind", "drive") == "drive" else ScheduleCycleSection
+            try:
+                section.model_validate(data)
+            except ValidationError as exc:
+                raise ValueError(f"[conditions.{name}.cycle]: {explain(exc, section)}") from None
         return self
 
     def controller_spec(self, name: str) -> factory.ControllerSpec:
