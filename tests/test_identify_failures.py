@@ -167,3 +167,25 @@ def test_free_runs_start_from_the_filtered_or_the_raw_first_sample(data):
     for initial, start in (("filtered", p.x[0, 0]), ("raw", p.x_raw[0, 0])):
         judge = E.Judge(res.judge.roles, res.judge.units, res.judge.bounds, initial)
         assert E.free_run(res.final[None], p, judge).x[0, 0] == start
+
+
+def _simulated(name: str, plant: str, seed: int, perturb: float, UA: float) -> Dataset:
+    table = pd.DataFrame({"case": [0, 0], "t": [0.0, 1.0], "x": [1.0, 2.0]})
+    prov = {"plant": plant, "seed": seed, "perturb": perturb, "plant_params": {"UA": {"value": UA, "unit": "W/K"}},
+            "command_line": f"tmscal datasets make {plant} --cases 4 --seed {seed} --perturb {perturb:g} --dataset {name}"}
+    return Dataset(name, table, [Channel("x", "degC", role="state")], dt=1.0, cases=[{"label": name}], provenance=prov)
+
+
+def test_an_evaluate_dataset_from_another_plant_is_named_with_the_command_that_makes_it_from_the_training_one():
+    from tmscal.identify.runner import other_plant
+
+    trained = _simulated("bev-p11", "bev", 11, 0.1, 361.4)
+    msg = other_plant(trained, _simulated("bev-ambients", "bev", 1, 0.0, 400.0))
+    assert "'bev-ambients' was simulated from another plant than the training data 'bev-p11'" in msg
+    assert "(bev perturb 0.0 seed 1 against bev perturb 0.1 seed 11; 1 parameters differ)" in msg
+    assert msg.endswith("make it from the training plant: tmscal datasets make bev --cases 4 --seed 11 --perturb 0.1 "
+                        "--dataset bev-ambients")
+    # another seed of the nominal plant (perturb 0) is the same plant; a recording is no simulation
+    assert other_plant(_simulated("a", "bev", 0, 0.0, 400.0), _simulated("b", "bev", 1, 0.0, 400.0)) is None
+    recording = Dataset("rig", trained.table, trained.channels, dt=1.0, cases=[{"label": "rig"}])
+    assert other_plant(trained, recording) is None

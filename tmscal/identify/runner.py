@@ -30,6 +30,7 @@ Register a kind with :func:`register_kind`; its recipe class derives from
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -281,6 +282,9 @@ def identify(kind: IdentifyKind, recipe: IdentifyRecipe, executor: Executor | No
     for name in recipe.evaluate.datasets:
         err = evaluate_on(kind, res, name, executor, progress, store_dir)
         res.extrapolation[name] = err
+        other = other_plant(res.dataset, store.load(name, store_dir))
+        if other:
+            res.warnings.append(IdentifyWarning("evaluate_other_plant", other, degrades=False))
         if err.n_diverged:
             res.warnings.append(IdentifyWarning("extrapolation_diverged", f"the model diverges on {err.n_diverged} of "
                                                 f"{len(err.names)} cases of [evaluate] dataset {name!r}", degrades=False))
@@ -308,6 +312,35 @@ def load_like(name: str, channels: list, units: dict, what: str, store_dir=None)
         if ds.channel(c).unit != units[c]:
             raise ConfigError(f"[evaluate] dataset {name!r}: channel {c!r} is in {ds.channel(c).unit}, the {what}'s in {units[c]}")
     return ds
+
+
+def other_plant(trained, evaluated) -> str | None:
+    """Why ``evaluated`` was simulated from another plant than ``trained`` (None: the same plant,
+    or either is not a simulation): its errors then measure the plants' difference, not the
+    model's extrapolation. The message gives the command that makes it from the training plant."""
+    a, b = trained.provenance or {}, evaluated.provenance or {}
+    if "plant_params" not in a or "plant_params" not in b:
+        return None
+    pa, pb = a["plant_params"], b["plant_params"]
+    differ = [k for k in pa if k not in pb or not np.isclose(pa[k]["value"], pb[k]["value"], rtol=1e-9, atol=0.0)]
+    if a.get("plant") == b.get("plant") and not differ:
+        return None
+    fix = ""
+    if a.get("plant") == b.get("plant") and b.get("command_line"):
+        fix = "; make it from the training plant: " + _retarget(b["command_line"], a.get("seed"), a.get("perturb"))
+    return (f"[evaluate] dataset {evaluated.name!r} was simulated from another plant than the training data "
+            f"{trained.name!r} ({b.get('plant')} perturb {b.get('perturb')} seed {b.get('seed')} against "
+            f"{a.get('plant')} perturb {a.get('perturb')} seed {a.get('seed')}; {len(differ)} parameters differ): "
+            f"its errors measure the plants' difference as well as the model's extrapolation{fix}")
+
+
+def _retarget(command_line: str, seed, perturb) -> str:
+    """``command_line`` with its ``--seed`` and ``--perturb`` set to ``seed`` and ``perturb``."""
+    out = command_line
+    for flag, value in (("--seed", seed), ("--perturb", perturb)):
+        if value is not None:
+            out = re.sub(rf"{flag}[ =]\S+", f"{flag} {value:g}", out)
+    return out
 
 
 def evaluate_on(kind: IdentifyKind, res: Identified, name: str, executor, progress, store_dir=None) -> E.SetErrors:
