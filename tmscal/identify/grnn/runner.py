@@ -23,7 +23,7 @@ from tmscal.errors import ConfigError, TmscalError
 from tmscal.identify.grnn.estimator import GRNNRegressor
 from tmscal.identify.grnn.model import GRNNModel
 from tmscal.identify.grnn.recipe import GRNNRecipe
-from tmscal.identify.runner import load_like
+from tmscal.identify.runner import load_like, other_plant
 from tmscal.identify.splits import split_cases, subset_cases
 from tmscal.recipes import runner
 
@@ -265,6 +265,9 @@ def run_grnn(recipe: GRNNRecipe, ctx):
     res = fit(recipe, ctx.store)
     for name in recipe.evaluate.datasets:
         res.evaluate[name] = evaluate_on(res, name, ctx.store)
+        other = other_plant(res.dataset, store.load(name, ctx.store))
+        if other:
+            ctx.warn("evaluate_other_plant", other, degrades=False)
     res.comparison = [_compare(res, variant, ctx) for variant in recipe.compare]
     _warnings(res, ctx)
     if ctx.artifacts is not None:
