@@ -99,8 +99,9 @@ def test_sweep_solves_and_the_exact_model_replays_as_the_oracle(tree):
                               "40_20_cold", "40_40_cold"}
     for key, r in m["runs"].items():
         assert r["status"] == "Solve_Succeeded" and r["iterations"] > 0 and r["solve_s"] > 0, key
-        assert set(r) >= {"status", "iterations", "solve_s", "objective", "input_std_frac", "T_bat_end",
+        assert set(r) >= {"status", "iterations", "solve_s", "objective", "input_std_frac", "input_move_frac", "T_bat_end",
                           "T_bat_end_constant_inputs"}
+        assert r["input_move_frac"] >= r["input_std_frac"] and r["input_move_frac"] > 0, key  # max |u - u_held| >= std
     assert m["solved_fraction"] == 1.0 and m["acceptable_fraction"] == 0.0 and m["skipped"] == 0
     # continuation: each horizon's finer mesh starts from its coarser optimum, primal and dual
     assert m["runs"]["40_20_hot"]["guess"] == "simulation" and m["runs"]["40_40_hot"]["guess"] == "40_20_hot (primal-dual)"
@@ -151,7 +152,30 @@ def test_a_chain_starts_from_the_best_of_its_coarse_presolves(tree):
         best = min(("case", "midpoint"), key=lambda st: pre[f"presolve:40_20_{c}:10:{st}"]["objective"])
         assert m["runs"][f"40_20_{c}"]["guess"] == f"presolve:40_20_{c}:10:{best} (primal-dual)"
         assert m["runs"][f"40_40_{c}"]["guess"] == f"40_20_{c} (primal-dual)" and m["runs"][f"20_10_{c}"]["guess"] == "simulation"
+        # the chain's time from nothing: both presolves, N = 20, then N = 40
+        runs = m["runs"]
+        pre_s = sum(pre[f"presolve:40_20_{c}:10:{st}"]["solve_s"] for st in ("case", "midpoint"))
+        assert runs[f"40_20_{c}"]["chain_s"] == pytest.approx(pre_s + runs[f"40_20_{c}"]["solve_s"])
+        assert runs[f"40_40_{c}"]["chain_s"] == pytest.approx(runs[f"40_20_{c}"]["chain_s"] + runs[f"40_40_{c}"]["solve_s"])
+        assert runs[f"20_10_{c}"]["chain_s"] == pytest.approx(runs[f"20_10_{c}"]["solve_s"])
     assert m["solved_fraction"] == 1.0 and m["replay"]["trusted"]["hot"]["ratio"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_a_start_after_a_failed_presolve_is_not_tried_and_its_chain_starts_from_a_simulation(tree):
+    code, s = assess(tree, "solver.presolve_dt_s=4", "solver.presolve_max_iter=1", "replay.full_box=false")
+    m = s["metrics"]
+    pre = m["presolves"]
+    for c in ("hot", "cold"):
+        assert pre[f"presolve:40_20_{c}:10:case"]["status"] == "Maximum_Iterations_Exceeded"
+        assert pre[f"presolve:40_20_{c}:10:midpoint"]["status"] == "not_tried"
+        assert pre[f"presolve:40_20_{c}:10:midpoint"]["iterations"] == 0
+        assert m["runs"][f"40_20_{c}"]["guess"] == "simulation"
+    # a failed presolve costs time only: every run solves, the run is ok, the presolves are warned
+    assert code == 0 and s["status"] == "ok" and m["solved_fraction"] == 1.0, s["message"]
+    w = [x for x in s["warnings"] if x["code"] == "ocp_presolve_failed"]
+    assert len(w) == 1 and not w[0]["degrades"]
+    assert "2 of 4 coarse presolves did not solve" in w[0]["message"]
+    assert "2 not tried after an earlier start of their chain failed" in w[0]["message"]
 
 
 @pytest.mark.parametrize("value", ["0", "-900", "900.5", "900.0", "true", '"900"'])
@@ -231,3 +255,17 @@ def test_the_plant_is_integrated_with_its_own_substeps_where_one_rk4_step_leaves
     assert m == 4 and "own 2 RK4 steps per second" in choice.reason  # the plant's own 2 per 1 s sample
     sim = simulate(plant, np.array([0.0, 2.0]), x0, u, d, method="rk4", substeps=m)
     assert sim.status == "ok" and np.all(np.isfinite(sim.x))
+
+
+def test_an_optimum_held_at_a_bound_has_a_small_std_and_a_large_move_from_the_held_inputs():
+    from tmscal.ocp_assessment import input_move_frac, input_std_frac
+
+    # two inputs of ranges 1 and 6000 over 300 intervals: the first steps from 0.28 to its bound 0 after one
+    # interval, the second from its held 1345 to 6000 at once and stays (the --perturb 0.1 model's hot optima)
+    u = np.zeros((300, 2))
+    u[0, 0] = 0.28
+    u[:, 1] = 6000.0
+    scale, held = np.array([1.0, 6000.0]), np.array([0.28, 1345.0])
+    assert input_std_frac(u, scale) == pytest.approx(0.28 * np.sqrt(299) / 300)  # 1.6 %: the std misses it
+    assert input_move_frac(u, held, scale) == pytest.approx((6000.0 - 1345.0) / 6000.0)
+    assert input_move_frac(np.repeat(held[None, :], 300, 0), held, scale) == 0.0

@@ -116,8 +116,8 @@ class SolverSpec(Section):
                                         "each of `starts`; the best optimum starts the chain. 0: no presolve")
     starts: list[Literal["case", "midpoint"]] = Field(
         default_factory=lambda: ["case", "midpoint"], min_length=1,
-        description="the presolve's initial points: a simulation with the case's inputs held, or with every input "
-                    "at the middle of its box")
+        description="the presolve's initial points, tried in order: a simulation with the case's inputs held, or with "
+                    "every input at the middle of its box; a start after one that did not solve is not tried")
     presolve_max_iter: int = Field(
         default=200, ge=1, description="IPOPT iterations a presolve may take; one that does not solve is counted and "
                                        "warned, and its chain starts from the other start's optimum or a simulation")
@@ -297,12 +297,25 @@ def run_job(job: SolveJob, source: tuple[SolveJob, OCPResult] | None = None) -> 
     return out, res
 
 
+PRESOLVE_NOT_TRIED = "not_tried"
+
+
 def run_chain(chain: list[SolveJob]) -> list[SolveOutcome]:
     """Solve a chain's jobs in order, each from its ``source`` job's optimum if that solved
     (continuation over meshes and horizons, :func:`run_job`; of several sources, the solved one with
-    the lowest objective), else from a simulation."""
+    the lowest objective), else from a simulation.
+
+    A presolve whose start comes after one that did not solve is not tried (status
+    :data:`PRESOLVE_NOT_TRIED`): measured on two bev-sindy models (nominal and ``--perturb 0.1``,
+    40 presolves over 20 chains), whenever the first start failed the second failed too, at 2.7-15 s
+    each."""
     out, solved = [], {}
+    presolve_failed = None
     for job in chain:
+        if job.role == "presolve" and presolve_failed is not None:
+            out.append(SolveOutcome(job.key, PRESOLVE_NOT_TRIED, message=f"not tried: the earlier start's presolve "
+                                    f"{presolve_failed} did not solve"))
+            continue
         keys = job.source if isinstance(job.source, tuple) else (job.source,)
         cands = [solved[k] for k in keys if k in solved]
         src = min(cands, key=lambda c: c[1].objective) if cands else None
@@ -310,6 +323,8 @@ def run_chain(chain: list[SolveJob]) -> list[SolveOutcome]:
         out.append(o)
         if o.status == "Solve_Succeeded":
             solved[job.key] = (job, res)
+        elif job.role == "presolve" and not o.skipped:
+            presolve_failed = f"{job.key} ({o.status})"
     return out
 
 
@@ -703,6 +718,29 @@ def input_std_frac(u: np.ndarray, scale: np.ndarray) -> float:
     return float(np.max(np.std(u, axis=0) / scale)) if u is not None and len(u) else 0.0
 
 
+def input_move_frac(u: np.ndarray, u_held: np.ndarray, scale: np.ndarray) -> float:
+    """The largest departure of an input from its held value (the case's), as a share of its range:
+    ``max_k max_t |u[t, k] - u_held[k]| / scale[k]`` for ``u`` ``(N, n_u)``. An optimum that steps to a
+    bound and stays there has a small standard deviation but a large departure."""
+    return float(np.max(np.abs(u - u_held[None, :]) / scale)) if u is not None and len(u) else 0.0
+
+
+def chain_solve_s(a: Assessment, key: str) -> float | None:
+    """The solve time from nothing to run ``key``'s optimum: its own, plus every solve its initial
+    point came from (the coarser meshes of its chain and all their presolves, tried or failed)."""
+    by_key = {j.key: j for j in a.jobs}
+    o, j = a.outcomes.get(key), by_key.get(key)
+    if o is None or o.skipped:
+        return None
+    total = o.solve_s
+    if isinstance(j.source, tuple):
+        total += sum(a.outcomes[k].solve_s for k in j.source if k in a.outcomes)
+    elif j.source is not None:
+        up = chain_solve_s(a, j.source)
+        total += up or 0.0
+    return total
+
+
 def metrics(a: Assessment) -> dict:
     model, cost = a.model_setup.model, a.cost
     track0 = list(cost.track)[0]
@@ -712,7 +750,7 @@ def metrics(a: Assessment) -> dict:
     runs, counts = {}, {}
     sweep = [j for j in a.jobs if j.role == "sweep"]
     n_solved = n_acc = n_skip = 0
-    act_ok, nearer_ok = [], []
+    act_ok, nearer_ok, depart_ok = [], [], []
     for j in sweep:
         o = a.outcomes[j.key]
         counts[o.status] = counts.get(o.status, 0) + 1
@@ -722,8 +760,9 @@ def metrics(a: Assessment) -> dict:
         const = a.constant[j.case]
         k_end = min(int(round(j.T)), len(const["t"]) - 1)
         entry = {"status": o.status, "iterations": o.iterations if not o.skipped else None,
-                 "solve_s": o.solve_s if not o.skipped else None, "objective": o.objective,
-                 "input_std_frac": input_std_frac(o.u, scale) if o.success else None,
+                 "solve_s": o.solve_s if not o.skipped else None, "chain_s": chain_solve_s(a, j.key),
+                 "objective": o.objective, "input_std_frac": input_std_frac(o.u, scale) if o.success else None,
+                 "input_move_frac": input_move_frac(o.u, j.u_prev, scale) if o.success else None,
                  "T_bat_end": float(o.y[-1, yi]) if o.success else None,
                  "T_bat_end_constant_inputs": float(const["y"][k_end, yi]) if k_end < len(const["y"]) else None,
                  "substeps": o.substeps, "build_s": o.build_s if not o.skipped else None,
@@ -731,6 +770,7 @@ def metrics(a: Assessment) -> dict:
         runs[run_key(j.T, j.N, j.case)] = entry
         if o.success and j.T >= a.recipe.sweep.act_min_horizon_s:
             act_ok.append(entry["input_std_frac"] >= 0.05)
+            depart_ok.append(entry["input_move_frac"] >= 0.05)
             if entry["T_bat_end_constant_inputs"] is not None:
                 nearer_ok.append(abs(entry["T_bat_end"] - ref) < abs(entry["T_bat_end_constant_inputs"] - ref))
     n = max(1, len(sweep))
@@ -738,6 +778,7 @@ def metrics(a: Assessment) -> dict:
            "skipped": n_skip, "status_counts": counts,
            "inputs_act_fraction": float(np.mean(act_ok)) if act_ok else None,
            "nearer_than_constant_fraction": float(np.mean(nearer_ok)) if nearer_ok else None,
+           "inputs_depart_fraction": float(np.mean(depart_ok)) if depart_ok else None,
            "budget_s": a.recipe.sweep.budget_s, "solves_wall_s": a.budget_spent_s, "compile_s": a.compile_s,
            "solver": {"hessian": a.recipe.solver.hessian, "continuation": a.recipe.solver.continuation},
            "substeps": sorted({o.substeps for o in a.outcomes.values() if o.substeps}),
@@ -778,11 +819,15 @@ def warnings_of(a: Assessment, m: dict, ctx) -> None:
     if extra:
         ctx.warn("replay_solve_failed", "replay solves that did not solve: "
                  + ", ".join(f"{o.key} ({o.status})" for o in extra))
-    pre = [f"{k} ({v['status']})" for k, v in m.get("presolves", {}).items() if v["status"] != "Solve_Succeeded"]
-    if pre:
+    pres = m.get("presolves", {})
+    pre = [f"{k} ({v['status']})" for k, v in pres.items() if v["status"] not in ("Solve_Succeeded", PRESOLVE_NOT_TRIED)]
+    untried = [k for k, v in pres.items() if v["status"] == PRESOLVE_NOT_TRIED]
+    if pre or untried:
         # a failed start only costs time: its chain starts from the other start's optimum, or from a simulation
-        ctx.warn("ocp_presolve_failed", f"{len(pre)} of {len(m['presolves'])} coarse presolves did not solve: "
-                 + ", ".join(pre), degrades=False)
+        ctx.warn("ocp_presolve_failed", f"{len(pre)} of {len(pres)} coarse presolves did not solve"
+                 + (": " + ", ".join(pre) if pre else "")
+                 + (f"; {len(untried)} not tried after an earlier start of their chain failed: {', '.join(untried)}"
+                    if untried else ""), degrades=False)
     for box, rows in (a.replay or {}).items():
         for c, row in rows.items():
             if row.get("ratio") is None and row.get("note"):

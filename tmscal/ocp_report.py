@@ -52,6 +52,10 @@ def _summary(doc, a: Assessment, m: dict) -> None:
         lines.append(f"The inputs act (an input's std ≥ 5 % of its range) in {m['inputs_act_fraction']:.0%} of the solved runs with "
                      f"T ≥ {r.sweep.act_min_horizon_s:g} s; the battery ends nearer T_ref than with the inputs held at the case's "
                      f"initial values in {m['nearer_than_constant_fraction']:.0%} of them (the thesis's inputs were constant).")
+        if m.get("inputs_depart_fraction") is not None and m["inputs_act_fraction"] < 1.0:
+            lines.append(f"An input departs from the case's held value by ≥ 5 % of its range in {m['inputs_depart_fraction']:.0%} "
+                         "of those runs: an optimum that steps the inputs to a bound (or a new level) and holds them there "
+                         "has a small standard deviation (the Runs table's max move from held / range).")
     for box, rows in (a.replay or {}).items():
         parts = [f"{c} {_fmt(row.get('ratio'), '.3f')}" for c, row in rows.items()]
         lines.append(f"Replay on the plant, {box} box: the model's T = {r.replay.horizon:g} s, N = {r.replay.intervals} "
@@ -128,12 +132,16 @@ def _sweep(doc, a: Assessment, m: dict) -> None:
     rows = []
     for key, v in m["runs"].items():
         T, N, c = key.split("_")
-        rows.append([float(T), int(N), c, v["status"], v["iterations"], v["solve_s"], v["objective"], v["input_std_frac"],
-                     v["T_bat_end"], v["T_bat_end_constant_inputs"], v.get("guess") or "–"])
-    s.tables.append(Table("Runs", ["T [s]", "N", "case", "status", "iterations", "solve [s]", "objective [K²·s]",
-                                   "max input std / range", "T_bat end [°C]", "T_bat end, constant inputs [°C]",
+        rows.append([float(T), int(N), c, v["status"], v["iterations"], v["solve_s"], v.get("chain_s"), v["objective"],
+                     v["input_std_frac"],
+                     v.get("input_move_frac"), v["T_bat_end"], v["T_bat_end_constant_inputs"], v.get("guess") or "–"])
+    s.tables.append(Table("Runs", ["T [s]", "N", "case", "status", "iterations", "solve [s]", "from nothing [s]",
+                                   "objective [K²·s]",
+                                   "max input std / range", "max move from held / range", "T_bat end [°C]",
+                                   "T_bat end, constant inputs [°C]",
                                    "initial point"], rows,
-                          note=f"Hessian: {r.solver.hessian}; initial point: a simulation with the case's inputs held, "
+                          note=f"Hessian: {r.solver.hessian}; from nothing: this solve plus every solve its initial point "
+                               "came from (its chain's coarser meshes and presolves); initial point: a simulation with the case's inputs held, "
                                "or the named run's optimum interpolated onto this mesh (continuation, from a presolve: see Presolves)"))
     s.tables.append(Table("Statuses", ["status", "runs"], sorted(m["status_counts"].items())))
     if m.get("presolves"):
