@@ -228,21 +228,22 @@ def start_grid(dt: float, n_min: int) -> list[float]:
     return sorted({float(f"{v:.4g}") for v in np.geomspace(lo, hi, START_GRID)})
 
 
-def regressed(model: SindyModel, pieces: list[Piece]) -> SindyModel | None:
+def regressed(model: SindyModel, pieces: list[Piece], targets: list[np.ndarray] | None = None) -> SindyModel | None:
     """``model`` with its active state coefficients (the latent weights ``K`` too) fitted by
-    least squares to the pieces' derivative estimates, the latent series given by its ``(A, B)``
-    (the pieces without the latent columns); None where the fit is singular."""
+    least squares to the pieces' derivative estimates (or ``targets``, one (n, n_x) array per
+    piece), the latent series given by its ``(A, B)`` (the pieces without the latent columns);
+    None where the fit is singular."""
     lp = apply_latent(pieces, model)
-    rows, targets = [], []
-    for p in lp:
+    rows, tg = [], []
+    for j, p in enumerate(lp):
         col = model._cols(p.x, p.u, p.d)
         Y = model._algebraic_cols(col, p.n)
         col.update({name: Y[:, k] for k, name in enumerate(model.output_names)})
         scaled = model._scaled(col)
         Z = np.column_stack([scaled[v] for v in model.terms.variables]) if model.terms.variables else np.zeros((p.n, 0))
         rows.append(np.asarray(model.terms.evaluate(Z)))
-        targets.append(p.x_dot)
-    Th, Xd = np.vstack(rows), np.vstack(targets)
+        tg.append(p.x_dot if targets is None else targets[j])
+    Th, Xd = np.vstack(rows), np.vstack(tg)
     coef = np.zeros_like(model.coef)
     for j, name in enumerate(model.state_names):
         r = model._rescale_of(name)
@@ -277,37 +278,54 @@ def select(recipe, data, earlier: list, executor, progress):
         raise ConfigError("latent.n_states: the latent states follow the inputs, and the recipe has none")
     units = [data.units[c] for c in sources]
     train, val = base.pieces["train"], base.pieces["validation"]
-    lat0, tried = _start(opt.model, n, sc, sources, units, train, base)
+    lat0, lat_oe, tried = _start(opt.model, n, sc, sources, units, train, base)
     seg_s, n_seg = base.recipe.refine.horizons()[-1]  # the longest horizon: the free runs judged are whole pieces
     L = max(2, round(float(seg_s) / sc.dt) + 1)
     warnings, info = [], {"status": "failed", "message": "", "n_latent": n}
     best, best_err = _option(start(opt.model, n, [sc.tau_slow] * n, sources, units), val, base,
                              "latent start (the lower rung)", None)
-    try:
-        res, model = fit(lat0, train, L, int(n_seg), recipe.seed, MAX_ITER, recipe.refine.ridge)
-        info = {**res.to_dict(), "n_latent": n, "segment_s": float(seg_s), "starts": tried}
-        cand, err = _option(model, val, base, "latent refined", info)
-        if cand.key <= best.key:
-            best, best_err = cand, err
-    except TmscalError as exc:
-        info["message"] = str(exc)
-        warnings.append(IdentifyWarning("latent_failed", f"the fit of {n} latent state(s) failed ({exc}); the rung is "
-                                        "its start, the lower rung"))
+    # the fit from the start of least training error among the lower rung and the derivative fits, then (a
+    # second basin) from the output-error start: each start and fit kept only where it is better on validation
+    for k, s0 in enumerate([lat0, lat_oe]):
+        if s0 is None:
+            continue
+        if k or tried[0][1] > min((v for _, v in tried[1:-1]), default=np.inf):  # a fitted start, not the lower rung
+            cand, err = _option(s0, val, base, "latent start (fitted)", None)
+            if cand.key < best.key:
+                best, best_err = cand, err
+        try:
+            res, model = fit(s0, train, L, int(n_seg), recipe.seed, MAX_ITER, recipe.refine.ridge)
+            rinfo = {**res.to_dict(), "n_latent": n, "segment_s": float(seg_s), "starts": tried,
+                     "start": "output error" if k else "lower rung or derivatives"}
+            cand, err = _option(model, val, base, "latent refined", rinfo)
+            if not k:
+                info = rinfo
+            if cand.key < best.key or (not k and cand.key <= best.key):
+                best, best_err, info = cand, err, rinfo
+        except TmscalError as exc:
+            info["message"] = str(exc)
+            warnings.append(IdentifyWarning("latent_failed", f"the fit of {n} latent state(s) from the "
+                                            f"{'output-error' if k else 'first'} start failed ({exc}); the rung "
+                                            "keeps the better of its starts and other fit"))
     best.refine = info
     sel = P.Selection("global", {None: best.model}, {None: best}, best_err, best.score)
     pieces = {s: apply_latent(base.pieces[s], best.model) for s in ("train", "validation", "test")}
     stage_s = {**base.stage_s, "latent": time.perf_counter() - t0}
     return replace(base, recipe=base.recipe.model_copy(update={"latent": recipe.latent}), pieces=pieces, sweep=[best],
                    candidates=[sel], selected=sel, stage_s=stage_s, warnings=[*base.warnings, *warnings],
-                   auto={**base.auto, "latent start time constants (s)": [float(f"{-1 / v:.4g}") for v in np.diag(lat0.meta["latent"]["A"])]})
+                   auto={**base.auto, "latent start time constants (s)": [float(f"{-1 / v:.4g}") for v in np.diag(lat0.meta["latent"]["A"])],
+                         "latent output-error start time constants (s)": [] if lat_oe is None else
+                         [float(f"{-1 / v:.4g}") for v in np.diag(lat_oe.meta["latent"]["A"])]})
 
 
-def _start(model: SindyModel, n: int, sc, sources, units, train: list[Piece], base) -> tuple[SindyModel, list]:
+def _start(model: SindyModel, n: int, sc, sources, units, train: list[Piece], base) -> tuple[SindyModel, SindyModel | None, list]:
     """The start of the latent fit: for each time constant of :func:`start_grid` (the new states
     at it and four times it, ...), the coefficients fitted to the derivatives, free-run over the
     training pieces; the one of least error (the lower rung itself, uncoupled, if none is better).
+    And the output-error start (:func:`_oe_start`), a second basin the rung is also fitted from.
 
-    Returns the start and ``[τ, training score]`` of each tried."""
+    Returns the start, the output-error start (None where its fit failed) and ``[τ, training
+    score]`` of each tried (the output-error start last)."""
     scale = base.scale
     k = n - len((model.meta.get("latent") or {}).get("states", []))
     best = start(model, n, [sc.tau_slow] * n, sources, units)
@@ -321,7 +339,44 @@ def _start(model: SindyModel, n: int, sc, sources, units, train: list[Piece], ba
         tried.append([tau, score])
         if score < best_score:
             best, best_score = cand, score
-    return best, tried
+    oe, oe_tau = _oe_start(model, n, sc, sources, units, train)
+    tried.append([f"output error (τ {', '.join(f'{v:.4g}' for v in oe_tau)} s)",
+                  float("inf") if oe is None else _train_score(oe, train, base.judge, scale)])
+    return best, oe, tried
+
+
+def oe_spreads(n: int, dt: float, n_max: int) -> list[np.ndarray]:
+    """The latent time constants the output-error start is tried at: ``n`` of them a factor 8
+    apart, the slowest the longest piece's duration, a quarter of it, or a sixteenth (at least
+    two steps; the fit moves them, they only pick its basin: the latent states are there for
+    the slow memory the measured states cannot hold)."""
+    hi = max((n_max - 1) * dt, 4 * dt)
+    return [np.maximum(hi / 4.0**s / 8.0 ** np.arange(n), 2 * dt) for s in (0, 1, 2)]
+
+
+def _oe_start(model: SindyModel, n: int, sc, sources, units, train: list[Piece]) -> tuple[SindyModel | None, list]:
+    """``n`` latent states (those ``model`` has replaced) with the dynamics of a linear
+    output-error fit of the measured states and ``n`` latent states
+    (:func:`tmscal.identify.sindy.latent_oe.fit`), and ``model``'s coefficients with their
+    weights regressed on that fit's derivatives along the training pieces (None where it fails),
+    and the fit's latent time constants (s)."""
+    from tmscal.identify.sindy import latent_oe
+
+    n_in = len(sources)
+    oe = latent_oe.fit(train, n_in, n, sc.dt, oe_spreads(n, sc.dt, sc.n_max))
+    if oe is None:
+        return None, []
+    n_x = len(model.states)
+    A, B = oe["A"], oe["B"]
+    core = strip(model)[0]
+    taken = {*core.state_names, *(s.name for s in core.inputs), *(s.name for s in core.disturbances), *core.output_names}
+    cand = with_latent(core, A[n_x:, n_x:], B[n_x:, :n_in], np.zeros((n_x, n)), latent_names(n, taken), sources, units)
+    targets = []
+    for p in train:
+        z = latent_series(p, A[n_x:, n_x:], B[n_x:, :n_in], n_in, held=True)
+        w = np.hstack([commands(p, n_in), p.d, np.ones((p.n, 1))])
+        targets.append(np.hstack([p.x, z]) @ A[:n_x].T + w @ B[:n_x].T)
+    return regressed(cand, train, targets), oe["tau"]
 
 
 def _train_score(model: SindyModel, train: list[Piece], judge, scale) -> float:
