@@ -98,16 +98,18 @@ def test_calibration_round_trips_to_identical_control(tmp_path):
     assert runs[0][0].u[150, 1] == 4.0 and runs[0][0].u[-1, 1] == 0.0  # the stored law: S1, then S0 after the step in w
 
 
-def test_engine_block_and_rls_recover_the_heat_rejection_of_the_model():
-    """Logs of the grey-box model itself (noise-free, at fixed speeds with load steps): the RLS on
-    its engine block recovers the scaled coefficients to the integration error."""
-    from tmscal.calibrate.recalibrate import EngineBlock, identify_heat_rejection
+COEF = ["a1_1", "a2_1", "a3_1", "a1_2", "a2_2", "a3_2"]
+BLOCK = (["T_eng_out_c", "T_eng_out_o", "T_eng1", "T_eng2"], ["T_eng_out_c", "T_eng_out_o"],
+         [["T_hex_c", "T_ht_c"], ["T_hex_o", "T_ht_o"]])
+
+
+def _engine_change_logs():
+    """Noise-free logs of the grey-box model with a1..a3 times 1.3, at fixed speeds with load steps."""
     from tmscal.models.simulate import simulate
 
-    coef = ["a1_1", "a2_1", "a3_1", "a1_2", "a2_2", "a3_2"]
     base = D.nominal_params(D.Effects.none())
-    true = {**base, **{k: base[k] * 1.3 for k in coef}}
-    plant, model = D.greybox_model(true), D.greybox_model()
+    true = {**base, **{k: base[k] * 1.3 for k in COEF}}
+    plant = D.greybox_model(true)
     rng = np.random.default_rng(1)
     n = 480
     t = np.arange(float(n))
@@ -117,18 +119,50 @@ def test_engine_block_and_rls_recover_the_heat_rejection_of_the_model():
     u = np.tile([0.55, 0.6, 2.0, 1.0], (n, 1))
     y = simulate(plant, t, D.steady_state(plant, u[0], d[0]), u, d, substeps=plant.meta["substeps"]).y  # stable at every speed
     on = plant.output_names
-    block = EngineBlock.of(model, ["T_eng_out_c", "T_eng_out_o", "T_eng1", "T_eng2"], ["T_eng_out_c", "T_eng_out_o"],
-                           [["T_hex_c", "T_ht_c"], ["T_hex_o", "T_ht_o"]], coef)
+    case = {"t": t, "T_in": y[:, [on.index("T_eng_in_c"), on.index("T_eng_in_o")]],
+            "T_out": y[:, [on.index("T_eng_out_c"), on.index("T_eng_out_o")]], "d": d}
+    return true, plant, case, u, d, y
+
+
+def test_engine_block_and_rls_recover_the_heat_rejection_of_the_model():
+    """Logs of the grey-box model itself (noise-free, at fixed speeds with load steps): the RLS on
+    its engine block recovers the scaled coefficients to the integration error."""
+    from tmscal.calibrate.recalibrate import EngineBlock, identify_heat_rejection
+
+    true, plant, case, u, d, y = _engine_change_logs()
+    block = EngineBlock.of(D.greybox_model(), *BLOCK, COEF)
     # the block reproduces the full model's engine rows
     x = D.steady_state(plant, u[0], d[0])
     iE = [plant.state_names.index(s) for s in block.states]
-    Tin = y[0, [on.index("T_eng_in_c"), on.index("T_eng_in_o")]]
-    np.testing.assert_allclose(np.asarray(block.f(x[iE], Tin, d[0], plant.p)).ravel(), plant.rhs(x, u[0], d[0])[iE], atol=1e-12)
-    case = {"t": t, "T_in": y[:, [on.index("T_eng_in_c"), on.index("T_eng_in_o")]],
-            "T_out": y[:, [on.index("T_eng_out_c"), on.index("T_eng_out_o")]], "d": d}
+    np.testing.assert_allclose(np.asarray(block.f(x[iE], case["T_in"][0], d[0], plant.p)).ravel(),
+                               plant.rhs(x, u[0], d[0])[iE], atol=1e-12)
     fit = identify_heat_rejection(block, [case], speed_index=0, burn_in_s=0.0, sensor_lags=(0.0, 3.0))
     assert fit.sensor_lag == 0.0
-    np.testing.assert_allclose(fit.identified, [true[k] for k in coef], rtol=0.03)
+    np.testing.assert_allclose(fit.identified, [true[k] for k in COEF], rtol=0.03)
+
+
+def test_a_misfit_block_is_refined_on_the_logs():
+    """The coolant side's heat capacity split wrongly between fluid and block (as the grey box's
+    campaign leaves it): the RLS alone misses a1..a3; with the masses re-estimated on the logs
+    (variable projection) it recovers them and the masses."""
+    from tmscal.calibrate.recalibrate import EngineBlock, identify_heat_rejection
+
+    true, plant, case, *_ = _engine_change_logs()
+    wrong = D.greybox_model({"m_eng_c": 12.0, "mC_eng1": 20.0})  # true 4 kg, 40 kJ/K
+    block = EngineBlock.of(wrong, *BLOCK, COEF)
+    plain = identify_heat_rejection(block, [case], speed_index=0, burn_in_s=0.0, sensor_lags=(0.0,))
+    assert np.max(np.abs(plain.identified / [true[k] for k in COEF] - 1)) > 0.1
+    fit = identify_heat_rejection(block, [case], speed_index=0, burn_in_s=0.0, sensor_lags=(0.0,),
+                                  refine=["m_eng_c", "mC_eng1"])
+    np.testing.assert_allclose(fit.identified, [true[k] for k in COEF], rtol=0.03)
+    m_c, mC_1 = (fit.refined[k][1] for k in ("m_eng_c", "mC_eng1"))
+    # the side's heat capacity is fixed to 1 %; the fluid's share (its time constant about 1 s, one
+    # sample) to 15 %
+    C_c = D.nominal_params()["C_c"]
+    assert m_c * C_c + mC_1 == pytest.approx(4.0 * C_c + 40.0, rel=0.01)
+    assert m_c == pytest.approx(4.0, rel=0.15) and mC_1 == pytest.approx(40.0, rel=0.06)
+    assert fit.refined["m_eng_c"][0] == 12.0
+    assert fit.lag_residuals[0.0] < 0.2 * plain.lag_residuals[0.0]
 
 
 def test_jit_builds_outside_the_working_directory(tmp_path, monkeypatch):
@@ -150,8 +184,9 @@ def test_jit_builds_outside_the_working_directory(tmp_path, monkeypatch):
 
 
 def test_recalibration_shortfalls_are_warnings():
-    """Undetermined, negative or inaccurate coefficients degrade the run; an RMSE beyond the
-    accepted ratio is said without degrading; a clean recalibration says nothing."""
+    """Undetermined or negative coefficients degrade the run; inaccurate ones and an RMSE beyond
+    the accepted ratio are said without degrading (the acceptance gates judge them); a clean
+    recalibration says nothing."""
     from types import SimpleNamespace
 
     from tmscal.calibrate.new_engine import warn_acceptance
@@ -164,7 +199,7 @@ def test_recalibration_shortfalls_are_warnings():
     warn_acceptance(run, {"a_rel_error": {"a1_1": 0.3, "a2_1": -1.5}, "a_max_rel_error": 1.5, "rmse_after": 2.2,
                           "rmse_nominal": 1.9, "rmse_after_over_nominal": 2.2 / 1.9}, ctx)
     assert warned == [("recalibration_undetermined", True), ("recalibration_negative", True),
-                      ("recalibration_inaccurate", True), ("recalibration_rmse", False)]
+                      ("recalibration_inaccurate", False), ("recalibration_rmse", False)]
     warned.clear()
     fit.identified, fit.std_error = np.array([1e-3, 0.01]), np.array([1e-5, 1e-4])
     warn_acceptance(run, {"a_rel_error": {"a1_1": 0.01, "a2_1": -0.02}, "a_max_rel_error": 0.02,
@@ -183,3 +218,55 @@ def test_design_gates_do_not_judge_the_recalibration():
     # the recalibration's metrics have no svm_accuracy: judging them by the design gates would be a ConfigError
     assert check_acceptance(new, {"a_max_rel_error": 0.3}) == []
     assert new.acceptance == gates
+
+
+def test_recalibration_gates_judge_the_engine_new_form():
+    """[recalibration.acceptance] gates --engine new only; a metric the logs cannot show (no truth: None) fails."""
+    from pydantic import ValidationError
+
+    from tmscal.recipes import check_acceptance
+
+    rc = {"acceptance": {"a_max_rel_error": "<= 0.05", "rmse_after_over_nominal": "<= 1.1"}}
+    new = recipe(engine="new", recalibration=rc)
+    v = check_acceptance(new, {"a_max_rel_error": 0.3, "rmse_after_over_nominal": 1.05})
+    assert [(x["metric"], x["passed"]) for x in v] == [("a_max_rel_error", False), ("rmse_after_over_nominal", True)]
+    v = check_acceptance(new, {"a_max_rel_error": None, "rmse_after_over_nominal": None})
+    assert [x["passed"] for x in v] == [False, False]
+    assert check_acceptance(recipe(recalibration=rc), {}) == []
+    with pytest.raises(ValidationError, match="recalibration.acceptance.a_max_rel_error"):
+        recipe(engine="new", recalibration={"acceptance": {"a_max_rel_error": "about 5 %"}})
+
+
+def test_sensor_lag_is_exact_for_a_signal_linear_between_samples():
+    """A ramp through a first-order lag from rest: ``t − τ(1 − e^(−t/τ))`` at every sample (a
+    hold-exact lag is half a sample late, which biased the speed term of the recalibration)."""
+    from tmscal.calibrate.recalibrate import sensor_lagged
+
+    t = np.arange(0.0, 30.0)
+    tau = 3.0
+    np.testing.assert_allclose(sensor_lagged(t[:, None], tau, 1.0)[:, 0], t - tau * (1 - np.exp(-t / tau)), atol=1e-12)
+    assert sensor_lagged(t, 0.0, 1.0) is t
+
+
+def test_rls_through_thermocouple_lags_finds_the_lag_and_the_coefficients():
+    """The grey-box model's logs through 3 s thermocouple lags (noise-free): the lag search between
+    the candidates 2 and 4 s lands on 3 s and the coefficients are recovered."""
+    from tmscal.calibrate.recalibrate import EngineBlock, identify_heat_rejection
+    from tmscal.models.simulate import simulate
+
+    true, _, case, u, d, _ = _engine_change_logs()
+    lagged = D.dyno_model({k: v for k, v in true.items()} | {"tau_tc": 3.0},
+                          D.Effects(pipes=False, valve_lag=False, thermocouple_lag=True))
+    x0 = np.r_[D.steady_state(D.greybox_model(true), u[0], d[0]), np.zeros(lagged.nx - 12)]
+    on = lagged.output_names
+    x0[12:] = D.greybox_model(true).output(x0[:12], u[0], d[0])[: lagged.nx - 12]
+    y = simulate(lagged, case["t"], x0, u, d, substeps=lagged.meta["substeps"]).y
+    case = {**case, "T_in": y[:, [on.index("T_eng_in_c"), on.index("T_eng_in_o")]],
+            "T_out": y[:, [on.index("T_eng_out_c"), on.index("T_eng_out_o")]]}
+    block = EngineBlock.of(D.greybox_model(), *BLOCK, COEF)
+    fit = identify_heat_rejection(block, [case], speed_index=0, burn_in_s=30.0, sensor_lags=(0.0, 2.0, 4.0))
+    assert fit.sensor_lag == pytest.approx(3.0, abs=0.05)
+    # a1_1 (a constant 0.1 K on the coolant's rise) keeps 7 % from the coolant's sub-second
+    # response to the inlet, interpolated between samples; the rest within 1 %
+    err = np.abs(fit.identified / [true[k] for k in COEF] - 1)
+    assert err[0] < 0.08 and np.max(err[1:]) < 0.01

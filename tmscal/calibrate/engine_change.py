@@ -91,7 +91,8 @@ def make_engine_change(calibration: str, factor: float = 1.3, seed: int = 0, noi
         "calibration": str(calibration), "calibration_file": str(cal_file),
         "calibration_design_model": cal.model.get("ref", {}), "heat_coefficients_scaled": list(HEAT_COEFFICIENTS),
         "command_line": shlex.join(["tmscal", "datasets", "make", "dyno", "--engine-change", f"{factor:g}", "--calibration",
-                                    str(calibration), "--seed", str(seed), "--dataset", name]),
+                                    str(calibration), "--seed", str(seed), "--dataset", name]
+                                   + (["--duration", str(int(duration_s))] if int(duration_s) != DURATION_S else [])),
         "excitation": {"speeds_rpm": list(SPEEDS), "load_range_Nm": list(LOAD_RANGE), "load_hold_s": LOAD_HOLD_S,
                        "water": {"T_cw_in": WATER[0], "W_cw": WATER[1]}},
         "controller": "the calibration's new controller (feedforward + PI-lag)",

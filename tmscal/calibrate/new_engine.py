@@ -108,9 +108,9 @@ def recalibrate_run(recipe: CalibrateRecipe, ctx) -> RecalibrationRun:
     block = EngineBlock.of(old_model, a.engine_states, [lp.output for lp in recipe.loops],
                            [a.inlet_states[lp.name] for lp in recipe.loops], coef)
     fit = identify_heat_rejection(block, _cases(recipe, ds, old_model), old_model.disturbance_names.index(recipe.signals.speed),
-                                  rc.burn_in_s, rc.settle_after_speed_s, rc.sensor_lags, rc.forgetting)
+                                  rc.burn_in_s, rc.settle_after_speed_s, rc.sensor_lags, rc.forgetting, rc.refine_block)
     wall["rls_s"] = time.perf_counter() - t0
-    new_values = dict(zip(coef, fit.identified.tolist()))
+    new_values = {**{k: v[1] for k, v in fit.refined.items()}, **dict(zip(coef, fit.identified.tolist()))}
     new_model = _with_params(old_model, new_values)
     # the new calibration: same maps, heat features from the new coefficients, feedback redesigned
     t0 = time.perf_counter()
@@ -218,7 +218,11 @@ def metrics(run: RecalibrationRun) -> dict:
         "log_duration_s": f.duration_s,
         "n_samples": f.n_samples,
         "rls_residual_rms_K": f.rls.residual_rms,
+        "fit_residual_rms_K": f.lag_residuals[f.sensor_lag],  # the batch fit's, against the logs' noise
+        "block_refined": {k: {"identified": a, "refined": b} for k, (a, b) in f.refined.items()},
     }
+    # gated by [recalibration.acceptance]; None where the logs carry no truth (real logs): not shown, so not met
+    out["a_max_rel_error"] = out["rmse_after_over_nominal"] = None
     if run.a_true:
         out["a_true"] = run.a_true
         out["a_rel_error"] = {k: v / run.a_true[k] - 1.0 for k, v in out["a_identified"].items()}
@@ -241,9 +245,11 @@ def metrics(run: RecalibrationRun) -> dict:
 
 def warn_acceptance(run: RecalibrationRun, m: dict, ctx) -> None:
     """What the recalibration did not achieve, as warnings: coefficients the logs do not
-    determine, or (with the truth known) identified beyond ``max_rel_error``, degrade the run
-    (the new calibration rests on them); an RMSE after recalibration beyond
-    ``max_rmse_over_nominal`` times the nominal engine's is said, not degrading (the loop holds)."""
+    determine (standard error beyond ``max_rel_std_error``) or below zero degrade the run (the
+    new calibration rests on figures in doubt); with the truth known, coefficients beyond
+    ``max_rel_error`` and an RMSE after recalibration beyond ``max_rmse_over_nominal`` times the
+    nominal engine's are said without degrading: they are target figures, judged by
+    ``[recalibration.acceptance]`` (exit 1)."""
     rc = run.recipe.recalibration
     rel_se = {k: abs(se / v) if v else math.inf for k, v, se in zip(run.fit.coefficients, run.fit.identified, run.fit.std_error)}
     loose = {k: v for k, v in rel_se.items() if v > rc.max_rel_std_error}
@@ -255,10 +261,10 @@ def warn_acceptance(run: RecalibrationRun, m: dict, ctx) -> None:
     if negative:
         ctx.warn("recalibration_negative", f"identified heat-rejection coefficients below zero: {', '.join(negative)}",
                  degrades=True)
-    if "a_max_rel_error" in m and m["a_max_rel_error"] > rc.max_rel_error:
+    if m.get("a_max_rel_error") is not None and m["a_max_rel_error"] > rc.max_rel_error:
         worst = max(m["a_rel_error"], key=lambda k: abs(m["a_rel_error"][k]))
         ctx.warn("recalibration_inaccurate", f"identified coefficients off the true ones by up to "
-                 f"{100 * m['a_max_rel_error']:.0f} % ({worst}; accepted {100 * rc.max_rel_error:g} %)", degrades=True)
+                 f"{100 * m['a_max_rel_error']:.0f} % ({worst}; accepted {100 * rc.max_rel_error:g} %)", degrades=False)
     ratio = m.get("rmse_after_over_nominal")
     if ratio is not None and ratio > rc.max_rmse_over_nominal:
         ctx.warn("recalibration_rmse", f"closed-loop RMSE after recalibration {m['rmse_after']:.2f} K is {ratio:.2f} times "
@@ -290,7 +296,10 @@ def document(run: RecalibrationRun, m: dict) -> Document:
             "(functions of heat rejection and flow); their heat feature now uses the identified coefficients, and the feedback "
             "is redesigned on the model with them.",
             f"Thermocouple lag assumed by the regression: {f.sensor_lag:g} s (least batch residual among "
-            f"{', '.join(f'{k:g}' for k in f.lag_residuals)} s)."]
+            f"{', '.join(f'{k:g}' for k in f.lag_residuals)} s); the block's residual on the logs "
+            f"{f.lag_residuals[f.sensor_lag]:.3f} K (batch), {f.rls.residual_rms:.3f} K (RLS a-priori, last half), against "
+            "the thermocouples' noise" + (f"; block parameters re-estimated on the logs: {', '.join(f.refined)}." if f.refined
+                                           else ".")]
     if "rmse_after" in m:
         text.append(f"Closed loop on the new engine: mean RMSE {m['rmse_before']:.3f} K with the old calibration, "
                     f"{m['rmse_after']:.3f} K after recalibration; the old engine under its own calibration: "
@@ -306,6 +315,11 @@ def document(run: RecalibrationRun, m: dict) -> Document:
                           note="RLS (44)-(45) on the engine block of the identified model; a0 kept at the old engine's value. "
                                "The speed and load terms carry a few per cent of the heat: at 0.2 K of thermocouple noise a "
                                "few minutes of logs fix the product term and the heat itself far better than them."))
+    if f.refined:
+        s.tables.append(Table("Engine block re-estimated on the logs", ["parameter", "identified", "refined"],
+                              [[k, a, b] for k, (a, b) in f.refined.items()],
+                              note="output error of the block over the logs (variable projection: the coefficients and the "
+                                   "initial block temperatures by least squares inside), before the RLS"))
     if "heat_rejection_max_rel_error" in m:
         s.tables.append(Table("Identified heat rejection over the speed and load ranges", ["loop", "max relative error"],
                               [[k, v] for k, v in m["heat_rejection_max_rel_error"].items()]))

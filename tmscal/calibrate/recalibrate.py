@@ -22,10 +22,11 @@ are set to the measured inlet temperature (the inlet is a convex mix of them). T
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+from scipy.optimize import least_squares, minimize_scalar
 
 from tmscal.calibrate.rls import RecursiveLeastSquares, RLSResult
 from tmscal.errors import ConfigError, DataError
@@ -175,6 +176,8 @@ class HeatRejectionFit:
     n_samples : int
         Regression samples used (per outlet).
     duration_s : float
+    refined : dict of str to (float, float)
+        Block parameters re-estimated on the logs: identified value, refined value.
     """
 
     coefficients: list[str]
@@ -186,33 +189,46 @@ class HeatRejectionFit:
     rls: RLSResult
     n_samples: int
     duration_s: float
+    refined: dict = field(default_factory=dict)
 
 
 def sensor_lagged(S: np.ndarray, tau: float, dt: float) -> np.ndarray:
-    """A first-order lag (exact for signals held per sample) along axis 0, from the first value."""
+    """A first-order lag along axis 0, from the first value, exact for a signal linear between
+    samples (the block's responses are continuous; a hold-exact lag would add half a sample of
+    delay, which the lag's choice then absorbs at the cost of the speed term)."""
     if tau <= 0:
         return S
     a = np.exp(-dt / tau)
+    b1 = tau / dt * (1 - a) - a  # weight of the previous sample
+    b0 = 1 - a - b1
     out = np.empty_like(S)
     out[0] = S[0]
     for k in range(1, len(S)):
-        out[k] = a * out[k - 1] + (1 - a) * S[k - 1]
+        out[k] = a * out[k - 1] + b0 * S[k] + b1 * S[k - 1]
     return out
 
 
 def identify_heat_rejection(block: EngineBlock, cases, speed_index: int, burn_in_s: float = 60.0,
                             settle_after_speed_s: float = 20.0, sensor_lags=(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0),
-                            forgetting: float = 1.0) -> HeatRejectionFit:
+                            forgetting: float = 1.0, refine=()) -> HeatRejectionFit:
     """RLS (44)-(45) for ``block.coefficients`` from logged cases.
 
     * Each case's initial block temperatures (the block is never measured) are estimated with the
       coefficients, as nuisance parameters: the block is affine in them too.
     * The thermocouples lag the temperatures they log. The inlet's lag passes through the block
       with it; the responses to the heat (and to the initial state) are lagged here by the same
-      first-order lag, whose time constant is the candidate of least batch residual.
+      first-order lag, whose time constant is the one of least batch residual (the candidates,
+      then a bounded search between the best one's neighbours).
     * At a fixed speed the flows are fixed, the block is time-invariant and the lag commutes with
-      it: samples less than ``settle_after_speed_s`` after a speed change are left out, as are the
-      first ``burn_in_s`` of each case.
+      it; across a speed change it does not, and the difference is a free response of block and
+      lag from the change on: so each held speed is a segment with its own initial block state,
+      and the samples less than ``settle_after_speed_s`` after a speed change (the lag's own
+      mode) are left out, as are the first ``burn_in_s`` of each case.
+    * ``refine``: block parameters (conductances, masses) the logs re-estimate before the RLS,
+      where the identified block does not fit them (the grey box's campaign splits the coolant
+      side's heat capacity between fluid and block poorly): the output error of the block is
+      minimised over their logarithms (within a factor 20 of the identified values), the
+      coefficients and initial states solved by least squares inside (variable projection).
 
     Parameters
     ----------
@@ -221,62 +237,107 @@ def identify_heat_rejection(block: EngineBlock, cases, speed_index: int, burn_in
         (n, n_loops) measured outlet temperatures, ``d`` (n, n_d) the model's disturbances.
     speed_index : int
         Position of the engine speed among the disturbances.
+    refine : sequence of str
+        Parameter names of the block refined on the logs (none: the identified block as it is).
     """
     m = block.model
-    p = m.p.copy()
     pnames = [s.name for s in m.params]
     ia = [pnames.index(c) for c in block.coefficients]
+    missing = [k for k in refine if k not in pnames or k in block.coefficients]
+    if missing:
+        raise ConfigError(f"recalibration.refine_block: {missing} are not parameters of model {m.name!r} (or are coefficients)")
+    ir = [pnames.index(k) for k in refine]
     na, nE = len(ia), len(block.states)
-    old = p[ia].copy()
-    p_free = p.copy()
+    old = m.p[ia].copy()
+    p_free = m.p.copy()
     p_free[ia] = 0.0
     iy = [block.states.index(o) for o in block.outputs]
-    n_par = na + nE * len(cases)
-    sims = []
+    logs = []
     for case in cases:
         t, T_in, T_out, D = (np.asarray(case[k], dtype=float) for k in ("t", "T_in", "T_out", "d"))
         if len(t) < 3:
             raise DataError("recalibration: a case of fewer than 3 samples")
-        X, S = block.simulate(t, T_in, D, p_free, np.zeros(nE))
         N = D[:, speed_index]
         changes = np.flatnonzero(np.r_[False, np.diff(N) != 0])
         last = np.full(len(t), t[0] - 1e9)
         for k in changes:
             last[k:] = t[k]
         keep = (t - t[0] >= burn_in_s) & (t - last >= settle_after_speed_s)
-        if keep.sum() < n_par:
-            raise DataError(f"recalibration: only {int(keep.sum())} usable samples in a case of {t[-1] - t[0]:g} s "
-                            f"(burn-in {burn_in_s:g} s, {settle_after_speed_s:g} s after each speed change)")
-        sims.append((t, T_out, X, S, keep))
+        # one segment per held speed, each from its own initial block state
+        for a, b in zip(np.r_[0, changes], np.r_[changes, len(t)]):
+            if b - a >= 3 and keep[a:b].sum() > nE:
+                logs.append((t[a:b], T_in[a:b], T_out[a:b], D[a:b], keep[a:b]))
+    n_par = na + nE * len(logs)
+    n_keep = sum(int(lg[4].sum()) for lg in logs)
+    if n_keep * len(iy) < 2 * n_par:
+        raise DataError(f"recalibration: only {n_keep} usable samples in {len(cases)} case(s) for {n_par} unknowns "
+                        f"(burn-in {burn_in_s:g} s, {settle_after_speed_s:g} s after each speed change)")
 
-    def system(tau):
+    def simulate(p):
+        return [(t, T_out, *block.simulate(t, T_in, D, p, np.zeros(nE)), keep) for t, T_in, T_out, D, keep in logs]
+
+    def system(tau, sims):
+        """The regression in time order (every outlet's sample k before sample k + 1), as the
+        estimator meets the logs: its a-priori errors are then the recursive predictions."""
         rows_phi, rows_z = [], []
         for c, (t, T_out, X, S, keep) in enumerate(sims):
             dt = float(t[1] - t[0])
+            phi = np.zeros((int(keep.sum()), len(iy), n_par))
+            z = np.empty((int(keep.sum()), len(iy)))
             for j, i in enumerate(iy):
                 Sl = sensor_lagged(S[:, i, :], tau, dt)
-                phi = np.zeros((int(keep.sum()), n_par))
-                phi[:, :na] = Sl[keep, :na]
-                phi[:, na + nE * c : na + nE * (c + 1)] = Sl[keep, na:]
-                rows_z.append(T_out[keep, j] - X[keep, i])
-                rows_phi.append(phi)
+                phi[:, j, :na] = Sl[keep, :na]
+                phi[:, j, na + nE * c : na + nE * (c + 1)] = Sl[keep, na:]
+                z[:, j] = T_out[keep, j] - X[keep, i]
+            rows_phi.append(phi.reshape(-1, n_par))
+            rows_z.append(z.reshape(-1))
         return np.vstack(rows_phi), np.concatenate(rows_z)
 
-    residuals = {}
-    for tau in sensor_lags:
-        Phi, z = system(float(tau))
+    def batch_error(tau, sims):
+        Phi, z = system(tau, sims)
         scale = _scale(Phi)
         theta, *_ = np.linalg.lstsq(Phi / scale, z, rcond=None)
-        residuals[float(tau)] = float(np.sqrt(np.mean((z - (Phi / scale) @ theta) ** 2)))
-    tau = min(residuals, key=residuals.get)
-    Phi, z = system(tau)
+        return z - (Phi / scale) @ theta
+
+    def lags(sims):
+        """The candidate lags' residuals, then the least residual between the best one's neighbours."""
+        rms = lambda tau: float(np.sqrt(np.mean(batch_error(float(tau), sims) ** 2)))  # noqa: E731
+        res = {float(tau): rms(tau) for tau in sensor_lags}
+        grid = sorted(res)
+        k = grid.index(min(res, key=res.get))
+        lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+        if hi > lo:
+            best = minimize_scalar(rms, bounds=(lo, hi), method="bounded", options={"xatol": 0.02})
+            if best.fun < res[grid[k]]:
+                res[float(best.x)] = float(best.fun)
+        return min(res, key=res.get), res
+
+    sims = simulate(p_free)
+    tau, residuals = lags(sims)
+    refined = {}
+    if ir:
+        start = np.log(np.maximum(m.p[ir], 1e-12))
+
+        def with_refined(x):
+            p = p_free.copy()
+            p[ir] = np.exp(x)
+            return p
+
+        sol = least_squares(lambda x: batch_error(tau, simulate(with_refined(x))), start, diff_step=1e-3,
+                            bounds=(start - np.log(20.0), start + np.log(20.0)), max_nfev=100)
+        p_free = with_refined(sol.x)
+        refined = {k: (float(m.p[i]), float(p_free[i])) for k, i in zip(refine, ir)}
+        sims = simulate(p_free)
+        tau, residuals = lags(sims)
+    Phi, z = system(tau, sims)
     scale = _scale(Phi)
     x_starts = np.concatenate([np.full(nE, float(np.mean(s[1][0]))) for s in sims])
     est = RecursiveLeastSquares(n_par, forgetting=forgetting, p0=1e4, theta0=np.r_[old, x_starts] * scale)
     res = est.run(Phi / scale, z)
     theta, se = res.theta / scale, res.std_error / scale
-    dur = float(sum(s[0][-1] - s[0][0] for s in sims))
-    return HeatRejectionFit(list(block.coefficients), old, theta[:na], se[:na], tau, residuals, res, len(z) // len(iy), dur)
+    dur = float(sum(c["t"][-1] - c["t"][0] for c in cases))
+    return HeatRejectionFit(list(block.coefficients), old, theta[:na], se[:na], tau, residuals, res, len(z) // len(iy), dur,
+                            refined)
 
 
 def _scale(Phi):

@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from tmscal.models.reference import ModelRef
-from tmscal.recipes import Recipe, Section, register
+from tmscal.recipes import Recipe, Section, parse_threshold, register
 
 ROLES = ("speed", "load", "water_temperature", "water_flow")
 
@@ -182,6 +182,8 @@ class RecalibrationRecipe(Section):
     settle_after_speed_s: float = Field(default=20.0, ge=0)
     sensor_lags: list[float] = Field(default_factory=lambda: [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
     forgetting: float = Field(default=1.0, gt=0, le=1)
+    refine_block: list[str] = Field(default_factory=list, description="block parameters (conductances, masses) re-estimated "
+                                    "on the logs before the RLS, where the identified block does not fit them (none: as identified)")
     max_rel_std_error: float = Field(default=0.05, gt=0, description="a coefficient whose standard error is above this "
                                      "share of its value is not determined by the logs: a degrading warning")
     max_rel_error: float = Field(default=0.05, gt=0, description="with the true coefficients in the dataset's provenance "
@@ -189,6 +191,15 @@ class RecalibrationRecipe(Section):
     max_rmse_over_nominal: float = Field(default=1.10, gt=0, description="closed-loop RMSE after recalibration over the "
                                          "nominal engine's under its own calibration, largest accepted (issue 15: 1.1)")
     figure: Fig14Recipe = Field(default_factory=Fig14Recipe)
+    acceptance: dict[str, str] = Field(default_factory=dict, description="the acceptance rules of the --engine new form "
+                                       "(on its metrics: a_max_rel_error, rmse_after_over_nominal, rls_residual_rms_K, ...); "
+                                       "the recipe's [acceptance] judges the design form")
+
+    @model_validator(mode="after")
+    def _rules(self):
+        for key, rule in self.acceptance.items():
+            parse_threshold(rule, f"recalibration.acceptance.{key}")
+        return self
 
 
 class AnalysisRecipe(Section):
@@ -219,8 +230,8 @@ class CalibrateRecipe(Recipe):
 
     def acceptance_rules(self) -> dict[str, str]:
         """``[acceptance]`` gates the design run's metrics; ``--engine new`` produces the
-        recalibration's metrics instead, judged by ``[recalibration]``'s own thresholds."""
-        return {} if self.engine == "new" else self.acceptance
+        recalibration's metrics instead, gated by ``[recalibration.acceptance]``."""
+        return self.recalibration.acceptance if self.engine == "new" else self.acceptance
 
     @model_validator(mode="after")
     def _loops(self):

@@ -14,7 +14,8 @@ def make(opts: dict, ctx: MakeContext) -> MadeDataset:
         from tmscal.calibrate import engine_change
 
         ds = engine_change.make_engine_change(opts["calibration"], opts["engine_change"], seed=opts["seed"],
-                                              noise=opts["noise"], name=ctx.name)
+                                              noise=opts["noise"], name=ctx.name,
+                                              duration_s=opts.get("duration") or engine_change.DURATION_S)
         return MadeDataset(ds, engine_change.document(ds), engine_change.metrics(ds), [])
 
     ds = make_dyno(seed=opts["seed"], perturb=opts["perturb"], ideal=opts["ideal"], noise=opts["noise"], name=ctx.name,
@@ -32,6 +33,8 @@ def _check(opts: dict) -> dict:
                           "calibration.json, a run directory or a calibrate recipe's stem)")
     if opts.get("calibration") and opts.get("engine_change") is None:
         raise ConfigError("--calibration is for --engine-change only")
+    if opts.get("duration") is not None and opts.get("engine_change") is None:
+        raise ConfigError("--duration is for --engine-change only")
     return opts
 
 
@@ -50,9 +53,11 @@ MAKER = register_maker(DatasetMaker(
                     "in [1-F, 1+F].", min=0.0, max=0.99),
         MakerOption("ideal", bool, False, "No rig effects (pipes, valve and thermocouple lags): the plant is the grey-box model."),
         MakerOption("noise", float, 1.0, "Scale of the sensor noise (1: 0.2 K and 0.5 % of flow; 0 turns it off).", min=0.0),
-        MakerOption("engine_change", float, None, "Instead of the campaigns: 10 minutes of closed-loop logs of an engine whose "
+        MakerOption("engine_change", float, None, "Instead of the campaigns: closed-loop logs (--duration) of an engine whose "
                     "heat rejection (a1..a3) is scaled by F, under the old calibration (--calibration), with the speed and "
                     "load variation the recalibration's RLS needs (§VI; e.g. 1.3).", min=0.01),
+        MakerOption("duration", int, None, "With --engine-change: seconds of logs (default 600; each of the four "
+                    "speeds is held a quarter of them).", min=60),
         MakerOption("calibration", str, None, "With --engine-change: the old calibration whose controller runs the new "
                     "engine: an engine's name (its newest calibration), a calibration.json of `tmscal calibrate`, a run "
                     "directory, or a calibrate recipe's stem (its latest run under reports/)."),
