@@ -65,12 +65,13 @@ def peer_condition(problem, values, setpoint):
     return np.array(F)
 
 
-def floor(summary: Path, engine_change: float | None = None) -> None:
+def floor(summary: Path, engine_change: float | None = None, only: list[str] | None = None) -> None:
     """Per proof condition and loop, the least RMSE any controller can reach on the cycle's setpoint
     steps alone (:func:`tmscal.calibrate.proof.setpoint_step_floor`, on the plant of the recipe),
     beside the RMSEs of a ``dyno-calibrate`` run: baseline RMSE / floor bounds the ratio baseline /
     new any controller can reach. With ``engine_change``, the floor on the engine whose a1..a3
-    are that many times the plant's as well (``datasets make dyno --engine-change``)."""
+    are that many times the plant's as well (``datasets make dyno --engine-change``); ``only``: these
+    proof condition ids, in this order (default: all)."""
     import json
 
     from tmscal.calibrate.engine_change import changed_params
@@ -86,7 +87,11 @@ def floor(summary: Path, engine_change: float | None = None) -> None:
     print(f"{'loop-condition':24s} {'floor [K]':>10s} {'new [K]':>9s} {'baseline [K]':>13s} {'baseline/new':>13s} {'baseline/floor':>15s}")
     ratios, bounds, floors, floors_changed = [], [], [], []
     t0 = time.perf_counter()
-    for cond in recipe.proof.conditions:
+    by_id = {c.id: c for c in recipe.proof.conditions}
+    unknown = [c for c in only or [] if c not in by_id]
+    if unknown:
+        raise SystemExit(f"--conditions: {unknown} are not proof conditions ({list(by_id)})")
+    for cond in [by_id[c] for c in only] if only else recipe.proof.conditions:
         other = setpoint_step_floor(recipe, changed, cond) if changed else {}
         for loop, v in setpoint_step_floor(recipe, plant, cond).items():
             key = f"{loop}-{cond.id}"
@@ -117,10 +122,11 @@ def main() -> None:
     ap.add_argument("--floor", action="store_true", help="instead: the proof's setpoint-step RMSE floor beside a run's RMSEs")
     ap.add_argument("--summary", type=Path, default=ROOT / "reports" / "dyno-calibrate" / "latest" / "summary.json",
                     help="with --floor: the dyno-calibrate run whose RMSEs are compared")
+    ap.add_argument("--conditions", nargs="+", default=None, help="with --floor: only these proof condition ids, in this order")
     ap.add_argument("--engine-change", type=float, default=None, help="with --floor: also the floor on an engine with a1..a3 this many times")
     a = ap.parse_args()
     if a.floor:
-        floor(a.summary, a.engine_change)
+        floor(a.summary, a.engine_change, a.conditions)
         return
     recipe = CalibrateRecipe.model_validate(tomllib.loads((ROOT / "recipes" / "dyno-calibrate.toml").read_text()) | {"model": {"plant": "dyno_greybox"}})
     model = plant_model("dyno_greybox")

@@ -270,3 +270,12 @@ def test_rls_through_thermocouple_lags_finds_the_lag_and_the_coefficients():
     # response to the inlet, interpolated between samples; the rest within 1 %
     err = np.abs(fit.identified / [true[k] for k in COEF] - 1)
     assert err[0] < 0.08 and np.max(err[1:]) < 0.01
+
+
+def test_engine_change_duration_is_for_engine_change_only():
+    from tmscal.errors import ConfigError
+    from tmscal.plants.dyno_maker import _check
+
+    assert _check({"engine_change": 1.3, "calibration": "dyno", "duration": 3600})["duration"] == 3600
+    with pytest.raises(ConfigError, match="--duration is for --engine-change only"):
+        _check({"engine_change": None, "calibration": None, "duration": 3600})
