@@ -143,6 +143,18 @@ def test_max_selector_lets_the_loop_wanting_more_win_and_the_loser_does_not_wind
     assert res2.x[-1, 0] == pytest.approx(70.0, abs=0.1)
 
 
+def test_a_loop_setpoint_naming_a_cycle_reference_follows_it():
+    """The HETV recipe's ambient-scheduled LT target: a condition's reference, followed by the PI loop."""
+    m = lag_model()
+    n = 1600
+    r = np.r_[np.full(800, 70.0), np.full(800, 80.0)][:, None]
+    cyc = Cycle("c", np.arange(n) * 1.0, np.full((n, 1), 40.0), r, ["T"])
+    res = run_closed_loop(m, PILoops([Loop("u", "T", "T", kp=-400.0, ti=80.0)]), cyc, [60.0], [2000.0])
+    assert res.x[799, 0] == pytest.approx(70.0, abs=0.05) and res.x[-1, 0] == pytest.approx(80.0, abs=0.05)
+    with pytest.raises(ConfigError, match="setpoints \\['T_ref'\\] name no reference"):
+        PILoops([Loop("u", "T", "T_ref", kp=-400.0, ti=80.0)]).reset(m, 1.0, np.array([2000.0]), LoopSignals.of_plant(m, ["T"]))
+
+
 def test_pi_loops_need_every_input_driven_or_fixed():
     with pytest.raises(ConfigError, match="neither for \\['u'\\]"):
         PILoops([]).reset(lag_model(), 1.0, np.array([2000.0]), LoopSignals.of_plant(lag_model(), []))
@@ -249,3 +261,20 @@ def test_preview_gains_of_a_measured_heat_from_step_tests_and_their_use_over_a_p
     with pytest.raises(ConfigError, match="not stepped plant disturbances"):
         identify_from_steps(plant, spec.model_copy(update={"previews": {"Q_low": ["Q_ctl"]}}),
                             np.r_[np.full(12, 25.0), 3000.0, 2400.0, 2400.0], None, 1.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("condition", ["25C", "45C"])
+def test_the_recipes_lt_targets_are_the_plants_steady_states_with_the_other_targets_met(condition):
+    """hetv-mpc's LT outlet targets (57.5 / 69.4 degC) follow its stated rule at the cycle's mean loads."""
+    from tmscal.loop_recipe import build_cycle, build_plant
+    from tmscal.plants.hetv_targets import consistent_lt_target
+    from tmscal.recipes import load_recipe
+
+    r = load_recipe("recipes/hetv-mpc.toml", "validate")
+    plant = build_plant(r.plant)
+    d = build_cycle(r, condition, plant).d.mean(axis=0)
+    T = consistent_lt_target(plant.model, d, T_high_out=95.0, io_high=7.0, io_low=12.0)
+    assert T == pytest.approx(r.conditions[condition].references["T_low_out"], abs=0.05)
+    # the fixed 65 degC of before is over-cooled at 25 degC and unreachable at 45 degC
+    assert (T < 60.0) if condition == "25C" else (T > 68.0)

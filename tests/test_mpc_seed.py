@@ -189,3 +189,40 @@ def test_a_limit_side_beyond_no_bound_is_no_bound_so_the_slack_keeps_its_unit():
     np.testing.assert_array_equal(ma.mqp_[0].A, mb.mqp_[0].A)
     free, _ = first_move(full, seed_errors(TARGETS), x0, U_PREV, D0, rate=1.0)
     assert a[0] > free[0] + 1e-3  # the limit acts: more fan than without it
+
+
+# --- a switched weight (the HETV recipe's two-mode LT pump) -----------------------------------------
+def _first_move_one(errors, T0, u_prev=0.4, mpc=None):
+    m = one_temperature()
+    if mpc is None:
+        mpc = MPC(Objective(), 50, 15, errors=errors, move_weight=3.0, slack_weight=(0.0, 100.0), discretisation="euler",
+                  estimator="plant", input_scale={"u": (0.0, 1.0)})
+        mpc.reset(m, 1.0, np.array([u_prev]), LoopSignals.of_plant(m, []))
+    obs = observation(m, [T0], [300.0], 51)
+    mpc.start(obs)
+    step = mpc.step(obs)
+    assert step.result.success
+    return step.u[0] - u_prev, mpc
+
+
+def test_an_error_active_only_above_or_below_an_output_is_the_mpc_with_or_without_it():
+    """Above 100 degC only the input-level error counts, at or below it only the temperature error; the
+    switch renews the QP's matrices and switching back gives the first move again."""
+    track = LinearError("dT", {"T": 1.0}, T_TARGET, gain=-K, weight=10.0)
+    level = LinearError("u_level", {"u": 1.0}, 0.9, gain=1.0, weight=10.0)
+    switched = [LinearError("dT", {"T": 1.0}, T_TARGET, gain=-K, weight=10.0, active={"output": "T", "below": 100.0}),
+                LinearError("u_level", {"u": 1.0}, 0.9, gain=1.0, weight=10.0, active={"output": "T", "above": 100.0})]
+    below, mpc = _first_move_one(switched, 96.0)
+    assert below == pytest.approx(_first_move_one([track], 96.0)[0], rel=1e-9)
+    above = _first_move_one(switched, 104.0, mpc=mpc)[0]
+    assert above == pytest.approx(_first_move_one([level], 104.0)[0], rel=1e-9)
+    assert above > 0.01 and abs(above - _first_move_one([track], 104.0)[0]) > 0.01  # toward the level 0.9, not the track's
+    assert _first_move_one(switched, 96.0, mpc=mpc)[0] == pytest.approx(below, rel=1e-9)
+
+
+def test_an_active_naming_no_output_or_no_side_is_a_config_error():
+    from tmscal.errors import ConfigError
+
+    for active in ({"output": "X", "above": 1.0}, {"output": "T"}, {"output": "T", "above": 1.0, "below": 2.0}):
+        with pytest.raises(ConfigError, match="active must be"):
+            _first_move_one([LinearError("dT", {"T": 1.0}, T_TARGET, gain=-K, weight=10.0, active=active)], 96.0)

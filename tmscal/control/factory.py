@@ -106,7 +106,7 @@ class LoopSpec(Section):
 
     input: str
     signal: str
-    setpoint: float
+    setpoint: float | str = Field(description="a number, or the name of a cycle reference (a condition's references)")
     kp: float | None = None
     ti: float | None = Field(default=None, gt=0)
     tt: float | None = Field(default=None, gt=0)
@@ -159,6 +159,8 @@ class ErrorSpec(Section):
     reference: float | str = 0.0
     gain: float = 1.0
     weight: float = 1.0
+    active: dict[str, str | float] | None = Field(default=None, description="weighed only while an output is above / below "
+                                                  "a value: {output = name, above = x} or {output = name, below = x}")
 
 
 class SubsystemSpec(Section):

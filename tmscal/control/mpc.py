@@ -73,6 +73,9 @@ class LinearError:
     ``reference`` is a number, or the name of a cycle reference (``ref``); ``coefficients`` map
     output names, or input names, to numbers. An input enters normalised to [0, 1] over its
     range, at the step's input (``u_{i−1}`` beside ``y_i``, the seed's ``u(k−1)`` in ``ξ(k)``).
+    ``active`` (optional), ``{"output": name, "above": x}`` or ``{"output": name, "below": x}``: the
+    error is weighed only while the model's output at the current state is above ``x`` (or at or
+    below it), a switched weight; ``None``: always (the default).
     """
 
     name: str
@@ -80,6 +83,7 @@ class LinearError:
     reference: float | str = 0.0
     gain: float = 1.0
     weight: float = 1.0
+    active: dict | None = None
 
 
 @dataclass
@@ -401,6 +405,15 @@ class MPC(PredictiveController):
                                   f"({m.input_names}) of the model")
             if isinstance(e.reference, str) and e.reference not in sig.references:
                 raise ConfigError(f"{where}: error {e.name!r} follows reference {e.reference!r}; the cycle has {sig.references}")
+        switches = []
+        for i, e in enumerate(errors):
+            if e.active is None:
+                continue
+            side = [k for k in ("above", "below") if k in e.active]
+            if e.active.get("output") not in names or len(side) != 1 or len(e.active) != 2:
+                raise ConfigError(f"{where}: error {e.name!r}: active must be {{output = <one of {names}>, above = x}} "
+                                  f"or {{output = ..., below = x}}, got {e.active}")
+            switches.append((i, names.index(e.active["output"]), side[0] == "above", float(e.active[side[0]])))
         bad = [n for n in self.limits if n not in names]
         if bad:
             raise ConfigError(f"{where}: limits name outputs {bad} the model does not have ({names})")
@@ -438,7 +451,7 @@ class MPC(PredictiveController):
         rate = np.array([self.rate_limits.get(n, np.inf) for n in m.input_names]) / span
         mqp = _ModeQP(qp=qp_solver(self.qp_solver, self.qp_settings))
         mqp.info = dict(rows=rows, used=used, E=E, Eu=Eu, mask=mask, gains=gains, weights=weights, ref_kind=ref_kind,
-                        price=price, lims=lims, span=span, u_base=base, R=R, rate=rate)
+                        price=price, lims=lims, span=span, u_base=base, R=R, rate=rate, switches=switches)
         if not hasattr(self, "mqp_"):
             self.mqp_ = {}
         self.mqp_[index] = mqp
@@ -487,12 +500,7 @@ class MPC(PredictiveController):
         Tt = np.vstack([T, T[-nu:]]) if mqp.pred.n_tail else T
         Eubig = np.kron(np.eye(nb), info["Eu"] * info["gains"][:, None])  # (nb·n_e, nb·n_u), normalised inputs
         GE = (Ebig @ Gs + Eubig @ Tt) * np.tile(info["mask"], (nb, Nc))
-        n_v = Nc * nu + 1
-        H = np.zeros((n_v, n_v))
-        H[:-1, :-1] = 2 * (GE.T @ (W[:, None] * GE) + np.diag(np.tile(info["R"], Nc)))
-        H[-1, -1] = 2 * self.slack_weight[1]
-        H[:-1, :-1] += 1e-9 * np.eye(n_v - 1)
-        info.update(Ebig=Ebig, Eubig=Eubig, W=W, GE=GE, Gs=Gs, price_big=price)
+        info.update(Ebig=Ebig, Eubig=Eubig, W_all=W, GE=GE, Gs=Gs, price_big=price, H_by={})
         # constraints: input box over the control horizon, soft output limits over the prediction horizon
         Tc = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(nu))
         rows_A = [np.hstack([Tc, np.zeros((Nc * nu, 1))])]
@@ -504,7 +512,30 @@ class MPC(PredictiveController):
             if np.isfinite(a):
                 rows_A.append(np.hstack([-Gs[sel] / scale, -np.ones((Np, 1))]))
         mqp.A = np.vstack(rows_A)
-        mqp.H = H
+        mqp.H, mqp.info["on"] = None, None
+
+    def _switch(self, mqp, x0, u_prev, d0):
+        """Set ``W`` and ``H`` for the errors weighed now (``active``); a new pattern renews the QP's matrices."""
+        info, lin = mqp.info, mqp.pred.lin
+        on = np.ones(len(info["weights"]), dtype=bool)
+        if info["switches"]:
+            y = lin.y0 + lin.C @ (np.asarray(x0, float) - lin.x0) + lin.D @ (np.asarray(u_prev, float) - lin.u0) \
+                + lin.Dd @ (np.asarray(d0, float) - lin.d0)
+            for i, j, above, x in info["switches"]:
+                on[i] = (y[j] > x) == above
+        key = on.tobytes()
+        if mqp.H is not None and info["on"] == key:
+            return
+        nb = len(info["W_all"]) // len(on)
+        info["W"] = info["W_all"] * np.tile(on, nb)
+        if key not in info["H_by"]:
+            GE, W, n_v = info["GE"], info["W"], info["GE"].shape[1] + 1
+            H = np.zeros((n_v, n_v))
+            H[:-1, :-1] = 2 * (GE.T @ (W[:, None] * GE) + np.diag(np.tile(info["R"], self.control_steps)))
+            H[-1, -1] = 2 * self.slack_weight[1]
+            H[:-1, :-1] += 1e-9 * np.eye(n_v - 1)
+            info["H_by"][key] = H
+        mqp.H, info["on"], mqp.new_matrices = info["H_by"][key], key, True
 
     def _bias(self, index, x0, u_prev, d0, k) -> np.ndarray:
         """The filtered one-step model error on the measured states (``offset_free_s``), shape (n_x,);
@@ -526,6 +557,7 @@ class MPC(PredictiveController):
         every = max(1, int(round(self.relinearise_s / self.dt_))) if self.relinearise_s > 0 else None
         if mqp.pred is None or (every is not None and k - mqp.k_lin >= every):
             self._linearise(index, x0, u_prev, d[0], k)
+        self._switch(mqp, x0, u_prev, d[0])
         pred = mqp.pred
         ns = len(info["used"])
         Yf = pred.free(x0, u_prev, d[np.minimum(np.arange(Np + 1), len(d) - 1)])

@@ -41,12 +41,13 @@ class Loop:
     """One PI loop: ``input`` from ``signal`` (a formula) toward ``setpoint``.
 
     ``u_ff`` is ``ū`` (None: the input at the loop's start, bumpless); ``kp`` may be negative (a
-    cooling loop: more input, lower signal).
+    cooling loop: more input, lower signal). ``setpoint`` is a number or the name of a cycle
+    reference (a condition's ``references``), followed as it is now.
     """
 
     input: str
     signal: str
-    setpoint: float
+    setpoint: float | str
     kp: float
     ti: float
     tt: float | None = None
@@ -101,6 +102,11 @@ class PILoops(Controller):
                 raise ConfigError(f"{where}: loop on {lp.input!r} needs kp != 0 and ti > 0, got kp = {lp.kp}, ti = {lp.ti}")
         self.signal_fn_ = _signal_function({"outputs": signals.outputs, "disturbances": signals.disturbances}, self.loops, where)
         self.j_ = np.array([signals.inputs.index(lp.input) for lp in self.loops], dtype=int)
+        bad = [lp.setpoint for lp in self.loops if isinstance(lp.setpoint, str) and lp.setpoint not in signals.references]
+        if bad:
+            raise ConfigError(f"{where}: setpoints {bad} name no reference of the cycle ({signals.references})")
+        self.sp_ = [signals.references.index(lp.setpoint) if isinstance(lp.setpoint, str) else float(lp.setpoint)
+                    for lp in self.loops]
         self.lo_, self.hi_ = signals.u_lower.copy(), signals.u_upper.copy()
         for n, (a, b) in self.bounds.items():
             if n not in signals.inputs:
@@ -114,7 +120,7 @@ class PILoops(Controller):
     def step(self, obs):
         t0 = time.perf_counter()
         y = np.asarray(self.signal_fn_(obs.y, obs.d)).ravel()
-        e = np.array([lp.setpoint for lp in self.loops]) - y
+        e = np.array([obs.r[s] if isinstance(s, int) else s for s in self.sp_]) - y
         kp = np.array([lp.kp for lp in self.loops])
         ti = np.array([lp.ti for lp in self.loops])
         self.e_ = e
