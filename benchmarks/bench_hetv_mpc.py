@@ -75,6 +75,7 @@ class DoMPC(PredictiveController):
         x = model.set_variable("_x", "x", shape=(m.nx, 1))
         u = model.set_variable("_u", "u", shape=(m.nu, 1))
         d = model.set_variable("_tvp", "d", shape=(m.nd, 1))
+        on = model.set_variable("_tvp", "on", shape=(len(self.errors), 1))  # 1 while an error is active (ours: _switch)
         DM = ca.DM
         model.set_rhs("x", DM(lin.x0) + DM(lin.A) @ (x - DM(lin.x0)) + DM(lin.B) @ (u - DM(lin.u0))
                       + DM(lin.Bd) @ (d - DM(lin.d0)) + DM(lin.offset))
@@ -88,12 +89,14 @@ class DoMPC(PredictiveController):
         iy = {n: i for i, n in enumerate(m.output_names)}
         iu = {n: i for i, n in enumerate(m.input_names)}
         on_y, on_u = 0, 0
-        for e in self.errors:  # z = gain · (Σ c·y + Σ c·ũ − reference), ũ the normalised input
+        self.lin_, self.iy_ = lin, iy
+        for i, e in enumerate(self.errors):  # z = gain · (Σ c·y + Σ c·ũ − reference), ũ the normalised input
             z = sum(c * (y[iy[n]] if n in iy else (u[iu[n]] - lo[iu[n]]) / span[iu[n]]) for n, c in e.coefficients.items())
+            term = on[i] * e.weight * (e.gain * (z - e.reference)) ** 2
             if any(n in iu for n in e.coefficients):
-                on_u = on_u + e.weight * (e.gain * (z - e.reference)) ** 2
+                on_u = on_u + term
             else:
-                on_y = on_y + e.weight * (e.gain * (z - e.reference)) ** 2
+                on_y = on_y + term
         mpc = do_mpc.controller.MPC(model)
         mpc.settings.n_horizon = N
         mpc.settings.t_step = self.dt_
@@ -111,8 +114,10 @@ class DoMPC(PredictiveController):
         def tvp_fun(t_now):
             for k in range(N + 1):
                 self.tvp["_tvp", k, "d"] = self.preview_[min(k, len(self.preview_) - 1)]
+                self.tvp["_tvp", k, "on"] = self.on_
             return self.tvp
 
+        self.on_ = np.ones(len(self.errors))
         mpc.set_tvp_fun(tvp_fun)
         mpc.setup()
         mpc.x0 = est.x_
@@ -122,6 +127,10 @@ class DoMPC(PredictiveController):
 
     def solve(self, index, x0, d, r, u_prev, k):
         self.preview_ = d
+        lin = self.lin_  # the errors' `active` as ours decides it: the model's output at the state now
+        y = lin.y0 + lin.C @ (np.asarray(x0, float) - lin.x0) + lin.D @ (u_prev - lin.u0) + lin.Dd @ (d[0] - lin.d0)
+        self.on_ = np.array([1.0 if e.active is None else float((y[self.iy_[e.active["output"]]] > e.active.get("above", e.active.get("below")))
+                                                                == ("above" in e.active)) for e in self.errors])
         t0 = time.perf_counter()
         u = np.asarray(self.mpc.make_step(np.asarray(x0, float).reshape(-1, 1))).ravel()
         stats = self.mpc.solver_stats
@@ -209,7 +218,9 @@ def main() -> None:
     Np = spec.prediction_steps
     from tmscal.control.mpc import LinearError
 
-    errors = [LinearError(**e.model_dump()) for e in spec.errors]
+    # a reference named by the error is the condition's (constant) reference: do-mpc's stage cost takes a number
+    errors = [LinearError(**{**e.model_dump(), "reference": float(part.r[0, part.reference_names.index(e.reference)])
+                             if isinstance(e.reference, str) else e.reference}) for e in spec.errors]
     same = dict(errors=errors, subsystems=[(s.errors, s.inputs) for s in spec.subsystems], move_weight=spec.move_weight,
                 discretisation=spec.discretisation, rate_limits={}, limits={}, slack_weight=spec.slack_weight)
     for solver in ("daqp", "osqp", "qpoases"):
