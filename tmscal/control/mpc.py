@@ -23,7 +23,8 @@ seed's (S31) leaves out. The cost, over inputs normalised to [0, 1] by their phy
 with **errors** ``e`` that are any linear maps of the outputs and the normalised inputs with a gain and a
 reference (the seed's weighted errors (S24)-(S27) are such maps: ``K_1·(T_high,target − T_high,out)``,
 ``K_3·((T_out − T_in) − ΔT_target)``; an input term weighs the input's level, as the seed's ``Q`` over
-its augmented states ``[ΔT…, u(k−1)]`` (S21)-(S23) does; the simple case tracks one output), per-error weights,
+its augmented states ``[ΔT…, u(k−1)]`` (S21)-(S23) does; the simple case tracks one output), per-error weights
+(an error may count only while an output is above, or at or below, a value: ``active``, a switched weight),
 prices ``p_j`` on power outputs (linearised), and one slack ``ε ≥ 0`` softening every output
 limit ``lo − ε·s ≤ y_i ≤ hi + ε·s`` (``s`` the limit's scale). Subject to the input box and the
 rate bounds ``|Δu| ≤ Δu_max``. It is a dense QP in ``N_c·n_u + 1`` unknowns, solved by
