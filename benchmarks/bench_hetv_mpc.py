@@ -28,7 +28,6 @@ import os
 import sys
 import time
 import tomllib
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -36,56 +35,46 @@ from threadpoolctl import threadpool_limits
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from _dompc import DoMPC  # noqa: E402
 from tmscal.closedloop import Cycle, run_closed_loop  # noqa: E402
 from tmscal.control import factory  # noqa: E402
 from tmscal.control.mpc import MPC  # noqa: E402
 from tmscal.control.objective import Objective  # noqa: E402
-from tmscal.control.predictive import PredictiveController  # noqa: E402
 from tmscal.loop_recipe import ClosedLoopRecipe, build_cycle, build_modes, build_plant, initial_state  # noqa: E402
 from tmscal.models.discretise import discretise  # noqa: E402
 from tmscal.models.linearise import linearise  # noqa: E402
-from tmscal.results import SolveResult  # noqa: E402
 
 
-class DoMPC(PredictiveController):
-    """do-mpc's linear MPC as a tmscal controller (the same estimate, preview and fallback as ours)."""
+class HetvDoMPC(DoMPC):
+    """do-mpc's linear MPC of the recipe's problem: the sampled model and the weighted errors as its stage cost."""
 
-    name = "do-mpc"
-
-    def __init__(self, objective, steps, modes, *, errors, move_weight, discretisation, **kw):
+    def __init__(self, objective, steps, modes, *, errors, discretisation, **kw):
         super().__init__(objective, steps, modes, **kw)
-        self.errors, self.move_weight, self.discretisation = errors, move_weight, discretisation
+        self.errors, self.discretisation = errors, discretisation
 
-    def prepare(self, index, mode):
-        pass
-
-    def start(self, obs):
-        super().start(obs)
+    def problem(self, do_mpc, obs):
         import casadi as ca
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            import do_mpc
-
         mode, est = self.modes_[0], self.estimators_[0]
-        m, N = mode.model, self.horizon_steps
+        m = mode.model
         lin = discretise(linearise(m, est.x_, est.u_of(self.u_last_), est.d_of(obs.d, obs.y)), self.dt_, self.discretisation)
         model = do_mpc.model.Model("discrete", "SX")
         x = model.set_variable("_x", "x", shape=(m.nx, 1))
         u = model.set_variable("_u", "u", shape=(m.nu, 1))
         d = model.set_variable("_tvp", "d", shape=(m.nd, 1))
-        on = model.set_variable("_tvp", "on", shape=(len(self.errors), 1))  # 1 while an error is active (ours: _switch)
+        model.set_variable("_tvp", "on", shape=(len(self.errors), 1))  # 1 while an error is active (ours: _switch)
         DM = ca.DM
         model.set_rhs("x", DM(lin.x0) + DM(lin.A) @ (x - DM(lin.x0)) + DM(lin.B) @ (u - DM(lin.u0))
                       + DM(lin.Bd) @ (d - DM(lin.d0)) + DM(lin.offset))
         model.setup()
         # the cost over the model's own symbols after setup (do-mpc rebuilds them there)
-        x, u, d = model.x["x"], model.u["u"], model.tvp["d"]
+        x, u, d, on = model.x["x"], model.u["u"], model.tvp["d"], model.tvp["on"]
         y = DM(lin.y0) + DM(lin.C) @ (x - DM(lin.x0)) + DM(lin.D) @ (u - DM(lin.u0)) + DM(lin.Dd) @ (d - DM(lin.d0))
         sig = self.signals_
         lo = np.array([sig.u_lower[sig.inputs.index(n)] for n in m.input_names])
-        span = np.array([sig.u_upper[sig.inputs.index(n)] for n in m.input_names]) - lo
+        span = self.input_span(m)
         iy = {n: i for i, n in enumerate(m.output_names)}
         iu = {n: i for i, n in enumerate(m.input_names)}
         on_y, on_u = 0, 0
@@ -97,33 +86,15 @@ class DoMPC(PredictiveController):
                 on_u = on_u + term
             else:
                 on_y = on_y + term
-        mpc = do_mpc.controller.MPC(model)
-        mpc.settings.n_horizon = N
-        mpc.settings.t_step = self.dt_
-        mpc.settings.store_full_solution = False
-        mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
+        self.preview_ = est.d_of(obs.d_preview, obs.y)
+        self.on_ = np.ones(len(self.errors))
         # do-mpc's lterm of x_k, u_k sums k = 0..N−1 and mterm adds x_N: the outputs at steps 1..N and the
         # inputs u_0..u_{N−1} as ours (the output term at the state now is a constant: no move changes it)
-        mpc.set_objective(lterm=self.dt_ * (on_y + on_u), mterm=self.dt_ * on_y)
-        mpc.set_rterm(u=np.full(m.nu, float(self.move_weight)) / span**2)
-        mpc.bounds["lower", "_u", "u"] = mode.u_lower
-        mpc.bounds["upper", "_u", "u"] = mode.u_upper
-        self.tvp = mpc.get_tvp_template()
-        self.preview_ = est.d_of(obs.d_preview, obs.y)
+        return model, self.dt_ * (on_y + on_u), self.dt_ * on_y
 
-        def tvp_fun(t_now):
-            for k in range(N + 1):
-                self.tvp["_tvp", k, "d"] = self.preview_[min(k, len(self.preview_) - 1)]
-                self.tvp["_tvp", k, "on"] = self.on_
-            return self.tvp
-
-        self.on_ = np.ones(len(self.errors))
-        mpc.set_tvp_fun(tvp_fun)
-        mpc.setup()
-        mpc.x0 = est.x_
-        mpc.u0 = est.u_of(self.u_last_)
-        mpc.set_initial_guess()
-        self.mpc = mpc
+    def fill(self, tvp, k):
+        tvp["_tvp", k, "d"] = self.preview_[min(k, len(self.preview_) - 1)]
+        tvp["_tvp", k, "on"] = self.on_
 
     def solve(self, index, x0, d, r, u_prev, k):
         self.preview_ = d
@@ -131,14 +102,7 @@ class DoMPC(PredictiveController):
         y = lin.y0 + lin.C @ (np.asarray(x0, float) - lin.x0) + lin.D @ (u_prev - lin.u0) + lin.Dd @ (d[0] - lin.d0)
         self.on_ = np.array([1.0 if e.active is None else float((y[self.iy_[e.active["output"]]] > e.active.get("above", e.active.get("below")))
                                                                 == ("above" in e.active)) for e in self.errors])
-        t0 = time.perf_counter()
-        u = np.asarray(self.mpc.make_step(np.asarray(x0, float).reshape(-1, 1))).ravel()
-        stats = self.mpc.solver_stats
-        status, ok = str(stats.get("return_status", "unknown")), bool(stats.get("success", False))
-        wall = time.perf_counter() - t0
-        if not ok:
-            return np.zeros((0, len(u))), np.inf, SolveResult(False, status, int(stats.get("iter_count", 0)), wall)
-        return u[None, :], 0.0, SolveResult(True, status, int(stats.get("iter_count", 0)), wall)
+        return self.make_step(x0)
 
 
 class Shadow(MPC):
@@ -230,7 +194,7 @@ def main() -> None:
             print("  (do-mpc states the coupled problem: the subsystems' decoupling is not expressible there; "
                   "ours is compared without it)")
             same["subsystems"] = []
-        leader = DoMPC(objective, Np, setup.modes, errors=errors, move_weight=spec.move_weight,
+        leader = HetvDoMPC(objective, Np, setup.modes, errors=errors, move_weight=spec.move_weight,
                        discretisation=spec.discretisation)
         shadow = Shadow(objective, Np, Np, setup.modes, leader=leader, **same)
         t0 = time.perf_counter()

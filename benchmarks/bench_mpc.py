@@ -31,7 +31,6 @@ import os
 import sys
 import time
 import tomllib
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -39,40 +38,30 @@ from scipy.linalg import expm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from _dompc import DoMPC  # noqa: E402
 from tmscal.closedloop import run_closed_loop  # noqa: E402
 from tmscal.control.mpc import MPC  # noqa: E402
 from tmscal.control.nmpc import NMPC  # noqa: E402
 from tmscal.control.objective import Objective  # noqa: E402
-from tmscal.control.predictive import PredictiveController  # noqa: E402
 from tmscal.loop_recipe import ClosedLoopRecipe, build_cycle, build_modes, build_plant, initial_state  # noqa: E402
 from tmscal.models.discretise import discretise  # noqa: E402
 from tmscal.models.linearise import linearise  # noqa: E402
-from tmscal.results import SolveResult  # noqa: E402
 
 
-class DoMPC(PredictiveController):
-    """do-mpc's MPC as a tmscal controller (same estimate, preview and fallback as ours)."""
+class BevDoMPC(DoMPC):
+    """do-mpc's MPC of the NMPC's problem: collocation on the model, or a discrete linear model (``linear``)."""
 
-    name = "do-mpc"
-
-    def __init__(self, objective, steps, modes, *, terminal_s, move_weight, linear=None, **kw):
+    def __init__(self, objective, steps, modes, *, terminal_s, linear=None, **kw):
         super().__init__(objective, steps, modes, **kw)
-        self.terminal_s, self.move_weight, self.linear = terminal_s, move_weight, linear
+        self.terminal_s, self.linear = terminal_s, linear
 
-    def prepare(self, index, mode):
-        pass
-
-    def start(self, obs):
-        super().start(obs)
+    def problem(self, do_mpc, obs):
         import casadi as ca
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            import do_mpc
-
         mode, est = self.modes_[0], self.estimators_[0]
-        m, N = mode.model, self.horizon_steps
+        m = mode.model
         model = do_mpc.model.Model("discrete" if self.linear is not None else "continuous", "SX")
         x = model.set_variable("_x", "x", shape=(m.nx, 1))
         u = model.set_variable("_u", "u", shape=(m.nu, 1))
@@ -111,47 +100,19 @@ class DoMPC(PredictiveController):
             nx = m.nx
             phi = expm(np.block([[lin_c.A, np.eye(nx)], [np.zeros((nx, 2 * nx))]]) * (self.dt_ + 0.5 * self.terminal_s))[:nx, nx:]
             tail = last * self.terminal_s * stage(out(x + ca.DM(phi) @ rate()))
-        mpc = do_mpc.controller.MPC(model)
-        mpc.settings.n_horizon = N
-        mpc.settings.t_step = self.dt_
-        mpc.settings.store_full_solution = False
-        mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
-        # do-mpc sums lterm over the horizon without the step (t_step = 1 s here, as ours integrates h·ℓ)
-        mpc.set_objective(lterm=self.dt_ * stage(out(x)) + tail, mterm=ca.SX(0))
-        sig = self.signals_
-        span = np.array([sig.u_upper[sig.inputs.index(n)] - sig.u_lower[sig.inputs.index(n)] for n in m.input_names])
-        mpc.set_rterm(u=np.full(m.nu, float(self.move_weight)) / span**2)
-        mpc.bounds["lower", "_u", "u"] = mode.u_lower
-        mpc.bounds["upper", "_u", "u"] = mode.u_upper
-        self.tvp = mpc.get_tvp_template()
         self.preview_ = (est.d_of(obs.d_preview, obs.y), obs.r_preview[:, self.r_index_[0]])  # do-mpc calls tvp_fun at set-up
+        # do-mpc sums lterm over the horizon without the step (t_step = 1 s here, as ours integrates h·ℓ)
+        return model, self.dt_ * stage(out(x)) + tail, ca.SX(0)
 
-        def tvp_fun(t_now):
-            dd, rr = self.preview_
-            for k in range(N + 1):
-                self.tvp["_tvp", k, "d"] = dd[min(k, len(dd) - 1)]
-                self.tvp["_tvp", k, "r"] = rr[min(k, len(rr) - 1)]
-                self.tvp["_tvp", k, "last"] = 1.0 if k == N - 1 else 0.0
-            return self.tvp
-
-        mpc.set_tvp_fun(tvp_fun)
-        mpc.setup()
-        mpc.x0 = est.x_
-        mpc.u0 = est.u_of(self.u_last_)
-        mpc.set_initial_guess()
-        self.mpc = mpc
+    def fill(self, tvp, k):
+        dd, rr = self.preview_
+        tvp["_tvp", k, "d"] = dd[min(k, len(dd) - 1)]
+        tvp["_tvp", k, "r"] = rr[min(k, len(rr) - 1)]
+        tvp["_tvp", k, "last"] = 1.0 if k == self.horizon_steps - 1 else 0.0
 
     def solve(self, index, x0, d, r, u_prev, k):
         self.preview_ = (d, r[:, self.r_index_[0]])
-        t0 = time.perf_counter()
-        u = np.asarray(self.mpc.make_step(np.asarray(x0, float).reshape(-1, 1))).ravel()
-        stats = self.mpc.solver_stats
-        status = str(stats.get("return_status", "unknown"))
-        ok = bool(stats.get("success", False))
-        wall = time.perf_counter() - t0
-        if not ok:
-            return np.zeros((0, len(u))), np.inf, SolveResult(False, status, int(stats.get("iter_count", 0)), wall)
-        return u[None, :], 0.0, SolveResult(True, status, int(stats.get("iter_count", 0)), wall)
+        return self.make_step(x0)
 
 
 def run(ctrl, plant, cycle, x0, u0, noise, objective) -> dict:
@@ -206,7 +167,7 @@ def main() -> None:
     N = args.horizon
     add(f"tmscal nmpc N={N}", NMPC(objective, N, N, modes, move_weight=move, terminal_s=tail, **est))
     if not args.skip_do_mpc_nmpc:
-        add(f"do-mpc collocation N={N}", DoMPC(objective, N, modes, terminal_s=tail, move_weight=move, **est))
+        add(f"do-mpc collocation N={N}", BevDoMPC(objective, N, modes, terminal_s=tail, move_weight=move, **est))
     Np, Nc = args.mpc_horizon, args.control_horizon
     for solver in ("daqp", "osqp", "qpoases"):
         add(f"tmscal mpc {solver} Np={Np} Nc={Nc}", MPC(objective, Np, Nc, modes, move_weight=move, terminal_s=tail,
@@ -214,7 +175,7 @@ def main() -> None:
     mode = modes[0]
     lin = discretise(linearise(mode.model, np.clip(np.r_[np.full(8, 35.0), u0], mode.x_lower, mode.x_upper),
                                np.clip(u0, mode.u_lower, mode.u_upper), cycle.d[0]), 1.0)
-    add(f"do-mpc linear Np={Np}", DoMPC(objective, Np, modes, terminal_s=tail, move_weight=move, linear=lin, **est))
+    add(f"do-mpc linear Np={Np}", BevDoMPC(objective, Np, modes, terminal_s=tail, move_weight=move, linear=lin, **est))
 
     print("\nsummary (speed-up = do-mpc's median step / ours; cost ratio = ours / do-mpc's)")
     by = {label: r for label, r, _ in rows}
