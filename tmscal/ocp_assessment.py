@@ -608,10 +608,9 @@ def _warm_compile(recipe, ms: Setup, ps: Setup, cost: Cost, cases, model, plant)
     if not recipe.solver.compile:
         return 0.0, "the per-interval functions run in CasADi's virtual machine (solver.compile = false)"
     t0 = time.time()
-    dts, pre = set(), set()  # the meshes of every solve; the presolves' (the model's only, _with_presolves)
-    horizons = [T for T, _, _ in _sweep_keys(recipe.sweep, [cases[0].name])]
-    for T, N, _ in _sweep_keys(recipe.sweep, [cases[0].name]):
-        dts.add(T / N)
+    pre = set()  # the presolves' meshes (the model's only, _with_presolves)
+    keys = list(_sweep_keys(recipe.sweep, [cases[0].name]))
+    dts, horizons = {T / N for T, N, _ in keys}, [T for T, _, _ in keys]  # the meshes and horizons of every solve
     if recipe.replay.enabled:
         dts.add(recipe.replay.horizon / recipe.replay.intervals)
         horizons.append(recipe.replay.horizon)
@@ -729,15 +728,15 @@ def chain_solve_s(a: Assessment, key: str) -> float | None:
     """The solve time from nothing to run ``key``'s optimum: its own, plus every solve its initial
     point came from (the coarser meshes of its chain and all their presolves, tried or failed)."""
     by_key = {j.key: j for j in a.jobs}
-    o, j = a.outcomes.get(key), by_key.get(key)
-    if o is None or o.skipped:
-        return None
-    total = o.solve_s
-    if isinstance(j.source, tuple):
-        total += sum(a.outcomes[k].solve_s for k in j.source if k in a.outcomes)
-    elif j.source is not None:
-        up = chain_solve_s(a, j.source)
-        total += up or 0.0
+    total, key_ = 0.0, key
+    while key_ is not None:
+        o, j = a.outcomes.get(key_), by_key[key_]
+        if o is None or o.skipped:
+            return None if key_ == key else total
+        total += o.solve_s
+        if isinstance(j.source, tuple):  # the presolves, which start from a simulation
+            return total + sum(a.outcomes[k].solve_s for k in j.source if k in a.outcomes)
+        key_ = j.source
     return total
 
 

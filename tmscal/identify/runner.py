@@ -280,9 +280,10 @@ def identify(kind: IdentifyKind, recipe: IdentifyRecipe, executor: Executor | No
     res.baselines = baselines(fitted_on, res.pieces["test"], res.roles)
     t1 = time.perf_counter()
     for name in recipe.evaluate.datasets:
-        err = evaluate_on(kind, res, name, executor, progress, store_dir)
+        ds = load_like(name, res.roles.all, res.units, "model", store_dir)
+        err = evaluate_on(kind, res, ds, executor, progress)
         res.extrapolation[name] = err
-        other = other_plant(res.dataset, store.load(name, store_dir))
+        other = other_plant(res.dataset, ds)
         if other:
             res.warnings.append(IdentifyWarning("evaluate_other_plant", other, degrades=False))
         if err.n_diverged:
@@ -343,12 +344,11 @@ def _retarget(command_line: str, seed, perturb) -> str:
     return out
 
 
-def evaluate_on(kind: IdentifyKind, res: Identified, name: str, executor, progress, store_dir=None) -> E.SetErrors:
-    """Free-run the final models on every case of dataset ``name`` (fitted elsewhere)."""
-    ds = load_like(name, res.roles.all, res.units, "model", store_dir)
+def evaluate_on(kind: IdentifyKind, res: Identified, ds, executor, progress) -> E.SetErrors:
+    """Free-run the final models on every case of dataset ``ds`` (fitted elsewhere; :func:`load_like`)."""
     pieces = whole_cases(ds, res.roles)
     kind.prepare(res, pieces)
-    return E.evaluate_set(res.final, res.attribute, pieces, res.judge, executor, progress, f"free run: {name}")
+    return E.evaluate_set(res.final, res.attribute, pieces, res.judge, executor, progress, f"free run: {ds.name}")
 
 
 def compare_variant(kind: IdentifyKind, recipe: IdentifyRecipe, variant, executor, progress, store_dir=None) -> dict:

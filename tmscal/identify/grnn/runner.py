@@ -162,9 +162,8 @@ def fit(recipe: GRNNRecipe, store_dir=None, dataset=None) -> GRNNFit:
     )
 
 
-def evaluate_on(res: GRNNFit, name: str, store_dir=None) -> PointErrors:
-    """The fitted GRNN's errors on every point of dataset ``name`` (fitted elsewhere)."""
-    ds = load_like(name, res.inputs + res.outputs, res.units, "GRNN", store_dir)
+def evaluate_on(res: GRNNFit, ds) -> PointErrors:
+    """The fitted GRNN's errors on every point of dataset ``ds`` (fitted elsewhere; ``load_like``)."""
     X, Y = ds.table[res.inputs].to_numpy(float), ds.table[res.outputs].to_numpy(float)
     return PointErrors.of(res.outputs, Y, res.model.predict(X))
 
@@ -264,8 +263,9 @@ def run_grnn(recipe: GRNNRecipe, ctx):
 
     res = fit(recipe, ctx.store)
     for name in recipe.evaluate.datasets:
-        res.evaluate[name] = evaluate_on(res, name, ctx.store)
-        other = other_plant(res.dataset, store.load(name, ctx.store))
+        ds = load_like(name, res.inputs + res.outputs, res.units, "GRNN", ctx.store)
+        res.evaluate[name] = evaluate_on(res, ds)
+        other = other_plant(res.dataset, ds)
         if other:
             ctx.warn("evaluate_other_plant", other, degrades=False)
     res.comparison = [_compare(res, variant, ctx) for variant in recipe.compare]
