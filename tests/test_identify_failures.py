@@ -189,3 +189,9 @@ def test_an_evaluate_dataset_from_another_plant_is_named_with_the_command_that_m
     assert other_plant(_simulated("a", "bev", 0, 0.0, 400.0), _simulated("b", "bev", 1, 0.0, 400.0)) is None
     recording = Dataset("rig", trained.table, trained.channels, dt=1.0, cases=[{"label": "rig"}])
     assert other_plant(trained, recording) is None
+    # a hand-edited provenance is compared, not trusted: a parameter missing or malformed differs
+    odd = _simulated("odd", "bev", 11, 0.1, 361.4)
+    odd.provenance["plant_params"] = {"UA": "junk", "C": {"value": 1.0}}
+    assert "2 parameters differ" in other_plant(trained, odd)
+    odd.provenance["plant_params"] = "junk"
+    assert other_plant(trained, odd) is None

@@ -320,10 +320,10 @@ def other_plant(trained, evaluated) -> str | None:
     or either is not a simulation): its errors then measure the plants' difference, not the
     model's extrapolation. The message gives the command that makes it from the training plant."""
     a, b = trained.provenance or {}, evaluated.provenance or {}
-    if "plant_params" not in a or "plant_params" not in b:
+    pa, pb = a.get("plant_params"), b.get("plant_params")
+    if not isinstance(pa, dict) or not isinstance(pb, dict):
         return None
-    pa, pb = a["plant_params"], b["plant_params"]
-    differ = [k for k in pa if k not in pb or not np.isclose(pa[k]["value"], pb[k]["value"], rtol=1e-9, atol=0.0)]
+    differ = [k for k in {*pa, *pb} if not _same_value(pa.get(k), pb.get(k))]
     if a.get("plant") == b.get("plant") and not differ:
         return None
     fix = ""
@@ -333,6 +333,14 @@ def other_plant(trained, evaluated) -> str | None:
             f"{trained.name!r} ({b.get('plant')} perturb {b.get('perturb')} seed {b.get('seed')} against "
             f"{a.get('plant')} perturb {a.get('perturb')} seed {a.get('seed')}; {len(differ)} parameters differ): "
             f"its errors measure the plants' difference as well as the model's extrapolation{fix}")
+
+
+def _same_value(p, q) -> bool:
+    """Whether two provenance parameter entries (``{"value": v, "unit": u}`` or a bare value) agree."""
+    p, q = (v.get("value") if isinstance(v, dict) else v for v in (p, q))
+    if isinstance(p, (int, float)) and isinstance(q, (int, float)):
+        return bool(np.isclose(p, q, rtol=1e-9, atol=0.0))
+    return p == q
 
 
 def _retarget(command_line: str, seed, perturb) -> str:
